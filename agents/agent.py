@@ -1,0 +1,161 @@
+"""The pure agent step: one robot's observation in, its command and broadcast out.
+
+The in-process simulator and the agent process both call `agent_step`; nothing here touches a
+clock, a socket or a random generator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from agents.laws import (
+    FlGains,
+    LLGains,
+    OrientationGains,
+    Vec2,
+    VssGains,
+    fl_ll,
+    fl_orientation,
+    fl_vr,
+    ll_geometry,
+    vss_ll,
+    vss_orientation,
+    vss_vr,
+)
+from agents.supervisor import Decision, Peer, SupervisorParams, SupervisorState, decide
+from protocol.messages import Broadcast, Command, Event, Observation
+from protocol.unicycle import arc_step, wrap_angle
+
+CONTROLLERS = ("vss", "fl")
+
+
+@dataclass(frozen=True, slots=True)
+class AgentConfig:
+    """Everything one robot knows before it starts: its identity, its slot, its laws and gains."""
+
+    id: str
+    priority: int
+    role: str
+    offset: Vec2
+    controller: str
+    dt: float
+    lead_velocity: Vec2
+    vss: VssGains = field(default_factory=VssGains)
+    orientation: OrientationGains = field(default_factory=OrientationGains)
+    ll: LLGains = field(default_factory=LLGains)
+    fl: FlGains = field(default_factory=FlGains)
+    supervisor: SupervisorParams = field(default_factory=SupervisorParams)
+    v_max: float = math.inf
+    omega_max: float = math.inf
+    max_age: float = math.inf
+
+
+@dataclass(frozen=True, slots=True)
+class AgentState:
+    mode: str = "hold"
+    leaders: tuple[str, ...] = ()
+    supervisor: SupervisorState = field(default_factory=SupervisorState)
+    theta_integral: float = 0.0
+    suppressed: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class AgentOutput:
+    state: AgentState
+    command: Command
+    broadcast: Broadcast
+    events: tuple[Event, ...]
+
+
+def peers_now(obs: Observation, max_age: float) -> list[Peer]:
+    """Neighbour broadcasts no older than max_age, each moved forward to obs.t along its own arc."""
+    peers = []
+    for b in obs.neighbours:
+        age = obs.t - b.t
+        if age > max_age or b.id == obs.id:
+            continue
+        x, y, th = arc_step(b.x, b.y, b.theta, b.v, b.omega, age) if age > 0.0 else (b.x, b.y, b.theta)
+        peers.append(Peer(b.id, x, y, th, b.v, b.omega, b.priority))
+    return peers
+
+
+def tracking_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
+    r, l = cfg.offset
+    ref_pose = (reference.x, reference.y, reference.theta)
+    u_r = (reference.v, reference.omega)
+    if cfg.controller == "fl":
+        return fl_vr(pose, ref_pose, u_r, r, l, cfg.fl)
+    return vss_vr(pose, ref_pose, u_r, r, l, cfg.vss)
+
+
+def mode_command(
+    cfg: AgentConfig,
+    decision: Decision,
+    pose: tuple[float, float, float],
+    reference: Peer,
+    vr_command: Vec2,
+    theta_integral: float,
+) -> Vec2:
+    """The command of the law that implements the decided mode, in the configured law family."""
+    if decision.mode == "vr":
+        return vr_command
+    if decision.mode == "orientation":
+        # Pure orientation tracking turns on the spot (v = 0): driving on while facing away would
+        # only grow the position error that VR tracking must then remove.
+        if cfg.controller == "fl":
+            return 0.0, fl_orientation(pose[2], reference.theta, reference.omega, cfg.fl)
+        return 0.0, vss_orientation(pose[2], reference.theta, reference.omega, theta_integral, cfg.orientation)
+    assert decision.leaders is not None and decision.desired is not None
+    geom = ll_geometry(pose, decision.leaders[0], decision.leaders[1], cfg.supervisor.D)
+    if cfg.controller == "fl":
+        return fl_ll(geom, decision.desired, cfg.fl, cfg.ll)
+    return vss_ll(geom, decision.desired, cfg.ll)
+
+
+def _limit(value: float, bound: float) -> float:
+    return value if -bound <= value <= bound else math.copysign(bound, value)
+
+
+def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOutput:
+    """One control tick of one robot, using only its observation."""
+    pose = obs.pose
+    peers = peers_now(obs, cfg.max_age)
+    events: list[Event] = []
+    reference = None
+    for p in peers:
+        if p.priority < cfg.priority and (reference is None or p.priority < reference.priority):
+            reference = p
+    sup_state = state.supervisor
+    theta_integral = state.theta_integral
+    leaders: tuple[str, ...] = ()
+    reason = ""
+    if reference is None and cfg.role == "leader":
+        mode, (v, omega) = "lead", cfg.lead_velocity
+    elif reference is None:
+        mode, (v, omega), reason = "hold", (0.0, 0.0), "reference not heard"
+    else:
+        vr_cmd = tracking_command(cfg, pose, reference)
+        others = [p for p in peers if p.id != reference.id]
+        e_theta = wrap_angle(pose[2] - reference.theta)
+        sup_state, decision = decide(
+            cfg.supervisor, sup_state, pose, cfg.priority, cfg.offset, reference, others, e_theta, vr_cmd
+        )
+        mode, leaders, reason = decision.mode, decision.leader_ids, decision.reason
+        theta_integral = theta_integral if state.mode == "orientation" and mode == "orientation" else 0.0
+        v, omega = mode_command(cfg, decision, pose, reference, vr_cmd, theta_integral)
+        if mode == "orientation":
+            theta_integral += e_theta * cfg.dt
+    suppressed = state.suppressed
+    if not (math.isfinite(v) and math.isfinite(omega)):
+        # Never pass a non-finite command to the wheels; stop and say so.
+        suppressed += 1
+        events.append(Event("nonfinite_command", obs.t, cfg.id, f"mode {mode}: ({v}, {omega}) replaced by (0, 0)"))
+        v, omega = 0.0, 0.0
+    v, omega = _limit(v, cfg.v_max), _limit(omega, cfg.omega_max)
+    if mode != state.mode:
+        events.append(Event("mode", obs.t, cfg.id, f"{state.mode} -> {mode}: {reason}"))
+    new_state = AgentState(mode, leaders, sup_state, theta_integral, suppressed)
+    command = Command(cfg.id, obs.tick, v, omega, mode)
+    broadcast = Broadcast(cfg.id, obs.tick, obs.t, pose[0], pose[1], pose[2], v, omega, cfg.priority, mode, leaders)
+    return AgentOutput(new_state, command, broadcast, tuple(events))

@@ -1,0 +1,43 @@
+"""Virtual-robot geometry (4), the desired formation slot and the tracking error (14)."""
+
+from __future__ import annotations
+
+import math
+
+from protocol.unicycle import wrap_angle
+
+
+def sat(value: float) -> float:
+    """The saturation of (13): value inside [-1, 1], its sign outside."""
+    return -1.0 if value < -1.0 else (1.0 if value > 1.0 else value)
+
+
+def vr_point(x: float, y: float, theta: float, r: float, l: float) -> tuple[float, float]:
+    """Position of follower i's virtual robot, (4): r to the left and l ahead of the follower."""
+    c, s = math.cos(theta), math.sin(theta)
+    return x - r * s + l * c, y + r * c + l * s
+
+
+def desired_slot(x_r: float, y_r: float, theta_r: float, r: float, l: float) -> tuple[float, float]:
+    """Where follower i must be for its VR to sit on the reference with theta_i = theta_r (the VRR)."""
+    c, s = math.cos(theta_r), math.sin(theta_r)
+    return x_r + r * s - l * c, y_r - r * c - l * s
+
+
+def slot_velocity(
+    x_r: float, y_r: float, theta_r: float, v_r: float, omega_r: float, r: float, l: float
+) -> tuple[float, float]:
+    """Velocity of the desired slot (the VRR), a point rigidly attached to the moving reference."""
+    x_s, y_s = desired_slot(x_r, y_r, theta_r, r, l)
+    return (
+        v_r * math.cos(theta_r) - omega_r * (y_s - y_r),
+        v_r * math.sin(theta_r) + omega_r * (x_s - x_r),
+    )
+
+
+def tracking_error(
+    pose_i: tuple[float, float, float], pose_r: tuple[float, float, float], r: float, l: float
+) -> tuple[float, float, float]:
+    """The error (14): VR pose minus reference pose, with the heading error wrapped to [-pi, pi)."""
+    x_v, y_v = vr_point(pose_i[0], pose_i[1], pose_i[2], r, l)
+    return x_v - pose_r[0], y_v - pose_r[1], wrap_angle(pose_i[2] - pose_r[2])

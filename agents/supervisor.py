@@ -1,0 +1,220 @@
+"""The reactive scheme of Section 4.2 as a pure supervisor that each follower runs for itself.
+
+It sees only what the robot observed (its own pose and its neighbours' broadcasts, predicted to
+now) and picks the mode, the two l-l leaders and their desired distances. The rules, and where they
+go beyond the paper, are documented in docs/reactive.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from agents.geometry import desired_slot, slot_velocity
+from agents.laws import LeaderPoint, Pose, Vec2
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorParams:
+    """Body sizes of 2.3 and the switching thresholds, with hysteresis on every way back."""
+
+    D: float = 3.0
+    d: float = 1.0
+    delta: float = 0.3
+    orientation_enter: float = math.pi / 2
+    orientation_exit: float = math.radians(60.0)
+    release_margin: float = 0.5
+    lookahead: float = 0.0
+
+    @property
+    def unsafe_distance(self) -> float:
+        """(9): a pair is unsafe at rho <= 2(D + d)."""
+        return 2.0 * (self.D + self.d)
+
+    @property
+    def clearance(self) -> float:
+        """2(D + d) + D + delta, the castor distance that (35)-(38) keep from a leader."""
+        return 2.0 * (self.D + self.d) + self.D + self.delta
+
+
+class Peer(NamedTuple):
+    """A neighbour as this robot believes it is now (a NamedTuple: built per neighbour per tick)."""
+
+    id: str
+    x: float
+    y: float
+    theta: float
+    v: float
+    omega: float
+    priority: int
+
+    @property
+    def vx(self) -> float:
+        return self.v * math.cos(self.theta)
+
+    @property
+    def vy(self) -> float:
+        return self.v * math.sin(self.theta)
+
+    def as_leader(self) -> LeaderPoint:
+        return LeaderPoint(self.id, self.x, self.y, self.vx, self.vy)
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorState:
+    mode: str = "vr"
+    conflicts: tuple[str, ...] = ()
+    rear_id: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    mode: str
+    reason: str
+    leaders: tuple[LeaderPoint, LeaderPoint] | None = None
+    desired: Vec2 | None = None
+
+    @property
+    def leader_ids(self) -> tuple[str, ...]:
+        return () if self.leaders is None else (self.leaders[0].name, self.leaders[1].name)
+
+
+_VR_STATE = SupervisorState("vr")
+_VR_DECISION = Decision("vr", "no conflict")
+_ORIENTATION_STATE = SupervisorState("orientation")
+
+
+def _tracking(params: SupervisorParams, state: SupervisorState, e_theta: float) -> tuple[SupervisorState, Decision]:
+    """No conflict: orientation tracking while |e_theta| is large (with hysteresis), else VR tracking."""
+    abs_e = abs(e_theta)
+    if abs_e >= params.orientation_enter or (state.mode == "orientation" and abs_e > params.orientation_exit):
+        return _ORIENTATION_STATE, Decision("orientation", f"heading error {math.degrees(e_theta):.0f} deg")
+    return _VR_STATE, _VR_DECISION
+
+
+def _side(ax: float, ay: float, bx: float, by: float, px: float, py: float) -> float:
+    """Sign of p relative to the directed line a -> b (positive on the left)."""
+    return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+
+
+def _closing_rate(pose: Pose, vel: Vec2, peer: Peer) -> float:
+    """d(rho)/dt between this robot driven at (v, omega) and the peer."""
+    dx, dy = pose[0] - peer.x, pose[1] - peer.y
+    rho = math.hypot(dx, dy)
+    if rho < 1e-9:
+        return 0.0
+    vx = vel[0] * math.cos(pose[2]) - peer.vx
+    vy = vel[0] * math.sin(pose[2]) - peer.vy
+    return (dx * vx + dy * vy) / rho
+
+
+def decide(
+    params: SupervisorParams,
+    state: SupervisorState,
+    pose: Pose,
+    priority: int,
+    offset: Vec2,
+    reference: Peer,
+    peers: Sequence[Peer],
+    e_theta: float,
+    tracking_command: Vec2,
+) -> tuple[SupervisorState, Decision]:
+    """One supervisor step for a follower. `peers` excludes the reference.
+
+    `tracking_command` is what the VR law would command now; it is used to decide whether a conflict
+    is over (the robot may go back to VR tracking only if that does not close in again).
+    """
+    r, l = offset
+    unsafe = params.unsafe_distance
+    core = unsafe + params.D
+    x, y = pose[0], pose[1]
+
+    # Conflicts: higher-priority robots within the unsafe distance; lower-priority ones yield to us.
+    conflicts: list[tuple[float, Peer]] = []
+    for peer in (reference, *peers):
+        if peer.priority >= priority:
+            continue
+        rho = math.hypot(x - peer.x, y - peer.y)
+        if rho <= unsafe:
+            conflicts.append((rho, peer))
+            continue
+        held = peer.id in state.conflicts and rho <= unsafe + params.release_margin
+        if not held and params.lookahead == 0.0:
+            continue
+        closing = _closing_rate(pose, tracking_command, peer)
+        if rho + min(0.0, closing) * params.lookahead <= unsafe or (held and closing < 0.0):
+            # Hysteresis: a conflict is released only once VR tracking would not close in again.
+            conflicts.append((rho, peer))
+    conflicts.sort(key=lambda item: (item[0], item[1].id))
+    conflict_ids = tuple(peer.id for _, peer in conflicts)
+
+    if not conflicts and state.mode != "ll_rear":
+        return _tracking(params, state, e_theta)
+
+    slot_x, slot_y = desired_slot(reference.x, reference.y, reference.theta, r, l)
+    slot_vx, slot_vy = slot_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, r, l)
+    vrr = LeaderPoint("VRR", slot_x, slot_y, slot_vx, slot_vy)
+
+    def rear_decision(peer: Peer) -> Decision:
+        # P_x: clearance from the peer, perpendicular to the peer->me line, on the side away from the reference.
+        ux, uy = x - peer.x, y - peer.y
+        norm = math.hypot(ux, uy) or 1.0
+        nx, ny = -uy / norm, ux / norm
+        if nx * (reference.x - peer.x) + ny * (reference.y - peer.y) > 0.0:
+            nx, ny = -nx, -ny
+        target = LeaderPoint("Px", peer.x + core * nx, peer.y + core * ny, peer.vx, peer.vy)
+        return Decision(
+            "ll_rear",
+            f"slot beyond the line {peer.id}-{reference.id} and {peer.id} near {reference.id}: rear route",
+            (peer.as_leader(), target),
+            (params.clearance, params.delta),
+        )
+
+    def opposite_side(peer: Peer) -> bool:
+        side_me = _side(peer.x, peer.y, reference.x, reference.y, x, y)
+        side_slot = _side(peer.x, peer.y, reference.x, reference.y, slot_x, slot_y)
+        return side_me * side_slot < 0.0
+
+    # A rear route, once taken, is kept until the robot is on its slot's side of the line and safe.
+    if state.mode == "ll_rear" and state.rear_id:
+        rear_peer = next((p for p in peers if p.id == state.rear_id), None)
+        if rear_peer is not None and (
+            opposite_side(rear_peer) or math.hypot(x - rear_peer.x, y - rear_peer.y) <= unsafe
+        ):
+            others = [p for _, p in conflicts if p.id != rear_peer.id]
+            if not others:
+                return SupervisorState("ll_rear", conflict_ids, rear_peer.id), rear_decision(rear_peer)
+
+    if len(conflicts) >= 2:
+        (_, first), (_, second) = conflicts[0], conflicts[1]
+        decision = Decision(
+            "ll_safe",
+            f"unsafe with {first.id} and {second.id}: keep clear of both",
+            (first.as_leader(), second.as_leader()),
+            (params.clearance, params.clearance),
+        )
+    elif conflicts:
+        _, peer = conflicts[0]
+        if peer.id == reference.id:
+            decision = Decision(
+                "ll_reference",
+                f"unsafe with the reference {peer.id}",
+                (peer.as_leader(), vrr),
+                (params.clearance, abs(math.hypot(r, l) - core) + params.delta),
+            )
+        elif opposite_side(peer) and math.hypot(peer.x - reference.x, peer.y - reference.y) <= 2.0 * unsafe:
+            decision = rear_decision(peer)
+        else:
+            rho_vrr = math.hypot(slot_x - peer.x, slot_y - peer.y)
+            decision = Decision(
+                "ll_follower",
+                f"unsafe with follower {peer.id}",
+                (peer.as_leader(), vrr),
+                (params.clearance, abs(rho_vrr - core) + params.delta),
+            )
+    else:
+        return _tracking(params, state, e_theta)
+    rear_id = decision.leaders[0].name if decision.mode == "ll_rear" and decision.leaders else ""
+    return SupervisorState(decision.mode, conflict_ids, rear_id), decision

@@ -1,0 +1,1 @@
+"""Run metrics and (later) the log tools: analyze, plot, compare, replay, verify."""

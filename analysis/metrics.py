@@ -1,0 +1,150 @@
+"""The run metrics: one implementation, used by `formation simulate` and by the log analysis.
+
+Everything is computed from ground truth: the true poses of every robot at every tick, the mode each
+robot reported for that tick, and which robot was the reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from protocol.messages import MODES
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+MODE_CODE = {mode: code for code, mode in enumerate(MODES)}
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Ground truth of a run, one row per tick: poses[t, robot] = (x, y, theta)."""
+
+    ids: tuple[str, ...]
+    dt: float
+    ticks: IntArray
+    poses: FloatArray
+    modes: IntArray
+    reference: IntArray
+    offsets: dict[str, tuple[float, float]]
+    failed: frozenset[str] = frozenset()
+
+    @property
+    def times(self) -> FloatArray:
+        return self.ticks.astype(np.float64) * self.dt
+
+
+@dataclass(frozen=True, slots=True)
+class MetricParams:
+    D: float
+    d: float
+    tolerance: float
+
+    @property
+    def contact_distance(self) -> float:
+        return 2.0 * self.D
+
+    @property
+    def unsafe_distance(self) -> float:
+        return 2.0 * (self.D + self.d)
+
+
+def wrap(angles: FloatArray) -> FloatArray:
+    wrapped: FloatArray = (angles + np.pi) % (2.0 * np.pi) - np.pi
+    return wrapped
+
+
+def slot_errors(traj: Trajectory, rid: str) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """dx = x_r - x_i, dy = y_r - y_i, dtheta = theta_r - theta_i for follower rid, and its slot error."""
+    i = traj.ids.index(rid)
+    rows = np.arange(len(traj.ticks))
+    ref = traj.poses[rows, traj.reference]
+    own = traj.poses[:, i]
+    r, l = traj.offsets[rid]
+    c, s = np.cos(ref[:, 2]), np.sin(ref[:, 2])
+    slot_x = ref[:, 0] + r * s - l * c
+    slot_y = ref[:, 1] - r * c - l * s
+    error = np.hypot(own[:, 0] - slot_x, own[:, 1] - slot_y)
+    delta = ref - own
+    delta[:, 2] = wrap(delta[:, 2])
+    return delta, error, ref
+
+
+def pair_distances(poses: FloatArray) -> tuple[FloatArray, list[tuple[int, int]]]:
+    n = poses.shape[1]
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    if not pairs:
+        return np.zeros((poses.shape[0], 0)), pairs
+    a = np.array([p[0] for p in pairs])
+    b = np.array([p[1] for p in pairs])
+    dist: FloatArray = np.hypot(poses[:, a, 0] - poses[:, b, 0], poses[:, a, 1] - poses[:, b, 1])
+    return dist, pairs
+
+
+def _stats(values: FloatArray) -> dict[str, float]:
+    if values.size == 0:
+        return {"mean": math.nan, "amplitude": math.nan}
+    return {"mean": float(values.mean()), "amplitude": float(values.max() - values.min())}
+
+
+def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float] | None = None) -> dict[str, Any]:
+    """The metric fields of the summary document (see README, "The summary document")."""
+    times = traj.times
+    duration = float(times[-1] + traj.dt) if len(times) else 0.0
+    dist, pairs = pair_distances(traj.poses)
+    out: dict[str, Any] = {}
+    if pairs:
+        flat = int(np.argmin(dist))
+        tick, pair = divmod(flat, len(pairs))
+        i, j = pairs[pair]
+        out["min_separation"] = float(dist[tick, pair])
+        out["min_separation_pair"] = sorted([traj.ids[i], traj.ids[j]])
+        out["min_separation_time"] = float(times[tick])
+        inside = dist < params.contact_distance
+        entered = inside[1:] & ~inside[:-1]
+        out["contacts"] = int(inside[0].sum() + entered.sum())
+        out["unsafe_time"] = float((dist <= params.unsafe_distance).any(axis=1).sum() * traj.dt)
+    else:
+        out.update(
+            min_separation=math.inf, min_separation_pair=[], min_separation_time=0.0, contacts=0, unsafe_time=0.0
+        )
+    lo, hi = window if window is not None else (duration / 2.0, duration)
+    in_window = (times >= lo - 1e-9) & (times <= hi + 1e-9)
+    robots: dict[str, Any] = {}
+    steady: dict[str, Any] = {}
+    converged = True
+    for k, rid in enumerate(traj.ids):
+        codes = traj.modes[:, k]
+        used = sorted({int(c) for c in np.unique(codes)})
+        entry: dict[str, Any] = {
+            "final_error": 0.0,
+            "settling_time": None,
+            "mode_switches": int(np.count_nonzero(codes[1:] != codes[:-1])),
+            "modes_used": [MODES[c] for c in used],
+            "status": "failed" if rid in traj.failed else "ok",
+        }
+        if rid in traj.offsets:
+            follower_rows = traj.reference != k
+            delta, error, _ = slot_errors(traj, rid)
+            final = float(error[-1])
+            entry["final_error"] = final
+            if final <= params.tolerance:
+                bad = np.flatnonzero((error > params.tolerance) | ~follower_rows)
+                entry["settling_time"] = float(times[bad[-1] + 1]) if bad.size else float(times[0])
+            elif rid not in traj.failed:
+                converged = False
+            sel = in_window & follower_rows
+            steady[rid] = {
+                "dx": _stats(delta[sel, 0]),
+                "dy": _stats(delta[sel, 1]),
+                "dtheta": _stats(delta[sel, 2]),
+            }
+        robots[rid] = entry
+    out["converged"] = converged
+    out["robots"] = robots
+    out["steady"] = steady
+    return out

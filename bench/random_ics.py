@@ -1,0 +1,102 @@
+"""Random initial positions and headings for the column and line formations: contact-free and converged rates.
+
+    python bench/random_ics.py [--trials 100] [--duration 200] [--seed 2026] [--jobs 2] [--json OUT]
+
+Each trial draws the followers' poses from its own seeded generator (SeedSequence(seed).spawn):
+x in [40, 130], y in [-40, 40], theta in [-pi, pi), redrawn until every pair starts more than 2(D + d)
+apart. The reference starts at (100, 0, 0) with u_r = (2.5, 0), as in Section 5.1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+
+from deploy.scenario import bundled, load_scenario
+from deploy.simulate import simulate
+
+
+def draw_poses(
+    rng: np.random.Generator, count: int, fixed: list[tuple[float, float]], min_gap: float
+) -> list[list[float]]:
+    while True:
+        poses = [
+            [float(rng.uniform(40, 130)), float(rng.uniform(-40, 40)), float(rng.uniform(-math.pi, math.pi))]
+            for _ in range(count)
+        ]
+        points = fixed + [(p[0], p[1]) for p in poses]
+        if all(math.dist(a, b) > min_gap for i, a in enumerate(points) for b in points[i + 1 :]):
+            return poses
+
+
+def trial(args: tuple[str, int, int, float, list[str]]) -> dict[str, Any]:
+    formation, index, seed, duration, extra = args
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(index + 1)[index])
+    base = load_scenario(bundled(formation))
+    gap = 2 * (base.supervisor.D + base.supervisor.d)
+    poses = draw_poses(rng, len(base.followers), [tuple(base.leader.pose[:2])], gap)  # type: ignore[list-item]
+    overrides = (
+        [f"run.duration={duration}"]
+        + [f"robots.{f.id}.pose=[{p[0]!r}, {p[1]!r}, {p[2]!r}]" for f, p in zip(base.followers, poses, strict=True)]
+        + extra
+    )
+    summary = simulate(load_scenario(bundled(formation), overrides)).summary()
+    return {
+        "formation": formation,
+        "trial": index,
+        "poses": poses,
+        "contacts": summary["contacts"],
+        "converged": summary["converged"],
+        "min_separation": summary["min_separation"],
+        "final_errors": {k: v["final_error"] for k, v in summary["robots"].items()},
+        "modes": {k: v["modes_used"] for k, v in summary["robots"].items()},
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--duration", type=float, default=200.0)
+    parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--formations", nargs="+", default=["column", "line"])
+    parser.add_argument("--set", action="append", default=[], help="scenario override for every trial")
+    parser.add_argument("--json", help="write every trial's result here")
+    args = parser.parse_args()
+    work = [(f, i, args.seed, args.duration, args.set) for f in args.formations for i in range(args.trials)]
+    started = time.perf_counter()
+    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
+        results = list(pool.map(trial, work, chunksize=4))
+    print(f"{'formation':<10}{'trials':>7}{'contact-free':>14}{'converged':>11}{'both':>7}")
+    for formation in args.formations:
+        rows = [r for r in results if r["formation"] == formation]
+        free = sum(r["contacts"] == 0 for r in rows)
+        conv = sum(r["converged"] for r in rows)
+        both = sum(r["contacts"] == 0 and r["converged"] for r in rows)
+        print(
+            f"{formation:<10}{len(rows):>7}{free / len(rows):>13.0%}{conv / len(rows):>11.0%}{both / len(rows):>7.0%}"
+        )
+        for r in rows:
+            if r["contacts"] or not r["converged"]:
+                print(
+                    f"   trial {r['trial']:>3}: contacts {r['contacts']} min sep {r['min_separation']:.2f} "
+                    f"errors {', '.join(f'{k} {v:.2f}' for k, v in r['final_errors'].items() if v)}",
+                    file=sys.stderr,
+                )
+    print(f"({len(results)} runs in {time.perf_counter() - started:.0f} s)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Shared contract of the formation system: errors, the unicycle model, scenarios and messages."""

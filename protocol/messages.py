@@ -1,0 +1,67 @@
+"""Messages exchanged between robots and the world. The wire codec (msgpack) lives in protocol/wire.py."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+MODES = ("vr", "orientation", "ll_reference", "ll_follower", "ll_rear", "ll_safe", "lead", "hold")
+"""Modes a robot reports: the paper's six, plus `lead` (the reference robot) and `hold` (no data, v = 0)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Broadcast:
+    """What a robot tells everyone each tick: the only thing other robots may learn about it."""
+
+    id: str
+    tick: int
+    t: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    omega: float
+    priority: int
+    mode: str
+    leaders: tuple[str, ...] = ()
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return self.x, self.y, self.theta
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """What the world delivers to one robot for one tick: its sensed pose and what it heard."""
+
+    id: str
+    tick: int
+    t: float
+    x: float
+    y: float
+    theta: float
+    neighbours: tuple[Broadcast, ...] = ()
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return self.x, self.y, self.theta
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A robot's velocity command for one tick, with the mode that produced it."""
+
+    id: str
+    tick: int
+    v: float
+    omega: float
+    mode: str
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """Something worth a line in the log: a mode switch with its reason, a contact, a fault."""
+
+    kind: str
+    t: float
+    robot: str
+    detail: str

@@ -1,0 +1,1 @@
+"""The world: ground truth, exact unicycle integration, and the channel that delivers observations."""

@@ -49,9 +49,13 @@ class LLGains:
 
 @dataclass(frozen=True, slots=True)
 class FlGains:
-    """Proportional gains of the feedback-linearization baselines ([12] VR tracking, [6] l-l)."""
+    """Proportional gains of the feedback-linearization baselines ([12] VR tracking, [6] l-l).
 
-    k: Vec2 = (0.5, 0.5)
+    The paper gives none. k defaults to 1.5 = K + Q/epsilon, the slope of the VSS reaching law inside its
+    boundary layer, so that both VR laws have the same small-signal closed-loop pole.
+    """
+
+    k: Vec2 = (1.5, 1.5)
     k_theta: float = 0.5
     k_ll: Vec2 = (0.6, 0.6)
 

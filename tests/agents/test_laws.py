@@ -1,0 +1,222 @@
+"""Each control law against the reaching law it was designed for, its determinant and its guard."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.geometry import desired_slot, sat, tracking_error, vr_point
+from agents.laws import (
+    FlGains,
+    LeaderPoint,
+    LLGains,
+    OrientationGains,
+    VssGains,
+    fl_ll,
+    fl_vr,
+    ll_geometry,
+    sliding_surface,
+    vss_ll,
+    vss_orientation,
+    vss_vr,
+)
+from protocol.errors import ControlError, FormationError
+from protocol.unicycle import arc_step
+
+VSS = VssGains()
+
+
+def b_i(theta: float, r: float, l: float) -> np.ndarray:
+    """B_i of (15) with the errata's second row."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -r * c - l * s], [s, -r * s + l * c], [0.0, 1.0]])
+
+
+def c_matrix(theta: float, r: float) -> np.ndarray:
+    return np.array([[1.0, 0.0, -abs(r) * math.sin(theta)], [0.0, 1.0, abs(r) * math.cos(theta)]])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_det_c_b_is_abs_r_plus_l(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        theta, r, l = rng.uniform(-math.pi, math.pi), rng.uniform(-20, 20), rng.uniform(-5, 30)
+        assert np.linalg.det(c_matrix(theta, r) @ b_i(theta, r, l)) == pytest.approx(abs(r) + l, abs=1e-9)
+
+
+def test_vr_point_kinematics_follow_b_i() -> None:
+    """Finite differences of (4) along the unicycle reproduce (5) with the errata's sign."""
+    x, y, th, v, w, h = 1.0, 2.0, 0.4, 1.5, -0.7, 1e-6
+    r, l = 10.0, 15.0
+    after = arc_step(x, y, th, v, w, h)
+    before = arc_step(x, y, th, v, w, -h)
+    rate = (np.array(vr_point(*after, r, l)) - np.array(vr_point(*before, r, l))) / (2 * h)
+    assert rate == pytest.approx(b_i(th, r, l)[:2] @ [v, w], abs=1e-6)
+
+
+def test_desired_slot_puts_the_vr_on_the_reference() -> None:
+    ref = (100.0, 5.0, 0.6)
+    x, y = desired_slot(*ref, 10.0, 15.0)
+    assert vr_point(x, y, ref[2], 10.0, 15.0) == pytest.approx(ref[:2], abs=1e-12)
+    assert desired_slot(100.0, 0.0, 0.0, 10.0, 15.0) == pytest.approx((85.0, -10.0))
+
+
+def surface_rate(pose_i, pose_r, u_i, u_r, r, l, h=1e-6):  # type: ignore[no-untyped-def]
+    """dS/dt by central differences, both robots moving under their commands."""
+    fwd = sliding_surface(arc_step(*pose_i, *u_i, h), arc_step(*pose_r, *u_r, h), r, l)
+    back = sliding_surface(arc_step(*pose_i, *u_i, -h), arc_step(*pose_r, *u_r, -h), r, l)
+    return (np.array(fwd) - np.array(back)) / (2 * h)
+
+
+@pytest.mark.parametrize(("r", "l"), [(10.0, 15.0), (0.0, 30.0), (10.0, 0.0), (-10.0, 0.0), (-4.0, 2.0)])
+def test_vss_vr_imposes_the_reaching_law_instantaneously(r: float, l: float) -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        pose_r = (rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-math.pi, math.pi))
+        pose_i = (
+            pose_r[0] + rng.uniform(-20, 20),
+            pose_r[1] + rng.uniform(-20, 20),
+            pose_r[2] + rng.uniform(-1.4, 1.4),
+        )
+        u_r = (rng.uniform(0, 3), rng.uniform(-0.3, 0.3))
+        u = vss_vr(pose_i, pose_r, u_r, r, l, VSS)
+        s = np.array(sliding_surface(pose_i, pose_r, r, l))
+        law = -np.array(VSS.K) * s - np.array(VSS.Q) * np.array([sat(v / VSS.epsilon) for v in s])
+        assert surface_rate(pose_i, pose_r, u, u_r, r, l) == pytest.approx(law, abs=1e-5)
+
+
+def test_vss_vr_refuses_a_degenerate_offset() -> None:
+    with pytest.raises(ControlError):
+        vss_vr((0.0, 0.0, 0.0), (1.0, 1.0, 0.0), (1.0, 0.0), 0.0, 0.0, VSS)
+
+
+def test_fl_vr_refuses_a_line_formation() -> None:
+    with pytest.raises(ControlError, match="l != 0"):
+        fl_vr((0.0, 0.0, 0.0), (1.0, 1.0, 0.0), (1.0, 0.0), 10.0, 0.0, FlGains())
+    assert issubclass(ControlError, FormationError) and issubclass(ControlError, ValueError)
+
+
+def test_fl_vr_linearizes_the_vr_error() -> None:
+    """d(p_v - p_r)/dt = -k (p_v - p_r): the VR error decays exactly as exp(-k t) in continuous time."""
+    gains = FlGains(k=(0.5, 0.8))
+    pose_i, pose_r, u_r, r, l = (80.0, -20.0, 0.3), (100.0, 0.0, 0.0), (2.5, 0.0), 10.0, 15.0
+    u = fl_vr(pose_i, pose_r, u_r, r, l, gains)
+    h = 1e-6
+    e = np.array(tracking_error(pose_i, pose_r, r, l)[:2])
+    fwd = np.array(tracking_error(arc_step(*pose_i, *u, h), arc_step(*pose_r, *u_r, h), r, l)[:2])
+    back = np.array(tracking_error(arc_step(*pose_i, *u, -h), arc_step(*pose_r, *u_r, -h), r, l)[:2])
+    assert (fwd - back) / (2 * h) == pytest.approx(-np.array(gains.k) * e, abs=1e-5)
+
+
+def test_orientation_reaching_law_along_a_closed_loop_trajectory() -> None:
+    """S = e + lam int(e) obeys dS/dt = -eta1 sat(S/eps) - eta2 S on the discrete closed loop."""
+    gains = OrientationGains()
+    dt = 0.01
+    theta, theta_r, omega_r, integral = 2.8, 0.0, 0.05, 0.0
+    residuals, rates = [], []
+    for _ in range(5000):
+        e = theta - theta_r
+        s = e + gains.lam * integral
+        omega = vss_orientation(theta, theta_r, omega_r, integral, gains)
+        integral += e * dt
+        theta += omega * dt
+        theta_r += omega_r * dt
+        s_next = (theta - theta_r) + gains.lam * integral
+        law = -gains.eta1 * sat(s / gains.epsilon) - gains.eta2 * s
+        residuals.append((s_next - s) / dt - law)
+        rates.append(abs(law))
+    # The only mismatch is the one-step lag of the integral term, lam * (e_{k+1} - e_k) = O(lam dt).
+    assert max(abs(x) for x in residuals) <= 2e-4 * max(rates) + 1e-9
+
+
+def ll_rates(pose, u, leaders, h=1e-6):  # type: ignore[no-untyped-def]
+    def xi(p, t):  # type: ignore[no-untyped-def]
+        moved = [LeaderPoint(q.name, q.x + q.vx * t, q.y + q.vy * t, q.vx, q.vy) for q in leaders]
+        g = ll_geometry(p, moved[0], moved[1], 3.0)
+        return np.array([g.l13, g.l23])
+
+    return (xi(arc_step(*pose, *u, h), h) - xi(arc_step(*pose, *u, -h), -h)) / (2 * h)
+
+
+def test_vss_ll_imposes_its_reaching_law_away_from_the_singularity() -> None:
+    gains = LLGains()
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(200):
+        leaders = [LeaderPoint(n, *rng.uniform(-20, 20, 2), *rng.uniform(-2, 2, 2)) for n in ("L1", "L2")]
+        pose = (*rng.uniform(-20, 20, 2), rng.uniform(-math.pi, math.pi))
+        geom = ll_geometry(pose, leaders[0], leaders[1], 3.0)
+        if abs(geom.sin_gamma21) < gains.singular_sin or min(geom.l13, geom.l23) < 1.0:
+            continue
+        desired = (11.3, 5.0)
+        u = vss_ll(geom, desired, gains)
+        s = np.array([geom.l13 - desired[0], geom.l23 - desired[1]])
+        law = -np.array(gains.H) * [sat(v / gains.epsilon) for v in s] - np.array(gains.Lambda) * s
+        assert ll_rates(pose, u, leaders) == pytest.approx(law, abs=1e-5)
+        checked += 1
+    assert checked > 100
+
+
+def test_fl_ll_is_the_proportional_law_of_6() -> None:
+    fl, guard = FlGains(k_ll=(0.6, 0.9)), LLGains()
+    leaders = [LeaderPoint("L1", 0.0, 0.0, 2.0, 0.0), LeaderPoint("L2", 10.0, 0.0, 2.0, 0.0)]
+    pose = (4.0, -8.0, 0.3)
+    geom = ll_geometry(pose, *leaders, 3.0)
+    u = fl_ll(geom, (11.3, 6.0), fl, guard)
+    want = -np.array(fl.k_ll) * (np.array([geom.l13, geom.l23]) - [11.3, 6.0])
+    assert ll_rates(pose, u, leaders) == pytest.approx(want, abs=1e-5)
+
+
+def test_det_b_is_d_sin_gamma21() -> None:
+    leaders = (LeaderPoint("L1", 0.0, 0.0, 0.0, 0.0), LeaderPoint("L2", 10.0, 0.0, 0.0, 0.0))
+    pose = (2.0, -7.0, 1.1)
+    geom = ll_geometry(pose, *leaders, 3.0)
+    cx, cy = 2.0 + 3.0 * math.cos(1.1), -7.0 + 3.0 * math.sin(1.1)
+    gamma1, gamma2 = math.atan2(cy, cx) - 1.1, math.atan2(cy, cx - 10.0) - 1.1
+    assert geom.det == pytest.approx(3.0 * math.sin(gamma2 - gamma1), abs=1e-12)
+    assert geom.l13 == pytest.approx(math.hypot(cx, cy))
+
+
+def test_singularity_guard_keeps_commands_finite_and_bounded() -> None:
+    """Castor crossing the line through both leaders: exact inverse outside, damped inside, never inf."""
+    gains = LLGains()
+    leaders = (LeaderPoint("L1", 0.0, 0.0, 2.5, 0.0), LeaderPoint("L2", 20.0, 0.0, 2.5, 0.0))
+    desired = (11.3, 11.3)
+    worst = 0.0
+    for y in np.linspace(-2.0, 2.0, 4001):
+        # Castor at (8, y): exactly on the leaders' line at y = 0, where det B = 0.
+        pose = (8.0 - 3.0, float(y), 0.0)
+        geom = ll_geometry(pose, *leaders, 3.0)
+        v, w = vss_ll(geom, desired, gains)
+        assert math.isfinite(v) and math.isfinite(w)
+        worst = max(worst, math.hypot(v, w))
+    rhs_bound = 2.5 + 0.1 + 0.6 * 12.0  # |b| + H + Lambda |S| over this sweep
+    d = 3.0
+    exact_bound = math.sqrt(2 * (1 + d * d)) / (d * gains.singular_sin) * math.sqrt(2) * rhs_bound
+    assert worst <= exact_bound
+    exactly_singular = ll_geometry((5.0, 0.0, 0.0), *leaders, 3.0)
+    assert exactly_singular.det == pytest.approx(0.0, abs=1e-12)
+    assert all(math.isfinite(c) for c in vss_ll(exactly_singular, desired, gains))
+
+
+def test_singularity_guard_is_continuous_at_its_threshold() -> None:
+    gains = LLGains()
+    leaders = (LeaderPoint("L1", 0.0, 0.0, 2.5, 0.0), LeaderPoint("L2", 20.0, 0.0, 2.5, 0.0))
+    commands, sines = [], []
+    for y in np.linspace(0.0, 6.0, 60001):
+        geom = ll_geometry((5.0, float(y), 0.0), *leaders, 3.0)
+        commands.append(vss_ll(geom, (11.3, 11.3), gains))
+        sines.append(abs(geom.sin_gamma21))
+    k = int(np.argmax(np.array(sines) >= gains.singular_sin))
+    assert k > 0
+    jump = math.dist(commands[k - 1], commands[k])
+    step = math.dist(commands[k], commands[k + 1])
+    assert jump <= 5 * step + 1e-9
+
+
+def test_castor_on_a_leader_gives_a_finite_command() -> None:
+    leader = LeaderPoint("L1", 3.0, 0.0, 1.0, 0.0)
+    geom = ll_geometry((0.0, 0.0, 0.0), leader, LeaderPoint("L2", 3.0, 5.0, 0.0, 0.0), 3.0)
+    assert all(math.isfinite(c) for c in vss_ll(geom, (11.3, 2.0), LLGains()))

@@ -1,0 +1,113 @@
+"""The supervisor picks each mode of 4.2 in a situation built for it, with hysteresis on the way back."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from agents.geometry import desired_slot
+from agents.supervisor import Peer, SupervisorParams, SupervisorState, decide
+
+FRESH = SupervisorState()
+P = SupervisorParams()  # D = 3, d = 1, delta = 0.3: unsafe at 8, clearance 11.3
+R = Peer("R", 100.0, 0.0, 0.0, 2.5, 0.0, 0)
+
+
+def run(pose, offset, peers=(), state=FRESH, e_theta=0.0, priority=2, cmd=(2.5, 0.0)):  # type: ignore[no-untyped-def]
+    return decide(P, state, pose, priority, offset, R, list(peers), e_theta, cmd)
+
+
+def test_thresholds_follow_the_paper() -> None:
+    assert P.unsafe_distance == 8.0
+    assert P.clearance == pytest.approx(11.3)
+
+
+def test_vr_when_nothing_is_near() -> None:
+    state, decision = run((60.0, -20.0, 0.0), (0.0, 15.0))
+    assert decision.mode == "vr" and decision.leaders is None and state.mode == "vr"
+
+
+def test_orientation_when_heading_error_reaches_90_degrees_with_hysteresis() -> None:
+    state, decision = run((60.0, -20.0, 2.0), (0.0, 15.0), e_theta=math.radians(120))
+    assert decision.mode == "orientation"
+    _, decision = run((60.0, -20.0, 2.0), (0.0, 15.0), state=state, e_theta=math.radians(75))
+    assert decision.mode == "orientation", "stays until below the exit threshold"
+    _, decision = run((60.0, -20.0, 2.0), (0.0, 15.0), state=state, e_theta=math.radians(55))
+    assert decision.mode == "vr"
+    _, decision = run((60.0, -20.0, 2.0), (0.0, 15.0), e_theta=math.radians(75))
+    assert decision.mode == "vr", "75 degrees does not enter orientation tracking"
+
+
+def test_ll_reference_35_when_unsafe_with_the_reference() -> None:
+    r, l = 0.0, 15.0
+    _, decision = run((94.0, -3.0, 0.0), (r, l))
+    assert decision.mode == "ll_reference"
+    assert decision.leader_ids == ("R", "VRR")
+    assert decision.desired == pytest.approx((11.3, abs(math.hypot(r, l) - 11.0) + 0.3))
+    assert decision.leaders is not None
+    assert (decision.leaders[1].x, decision.leaders[1].y) == pytest.approx(desired_slot(100.0, 0.0, 0.0, r, l))
+    assert (decision.leaders[1].vx, decision.leaders[1].vy) == pytest.approx((2.5, 0.0))
+
+
+def test_ll_follower_36_when_unsafe_with_a_higher_priority_follower() -> None:
+    f1 = Peer("F1", 70.0, -10.0, 0.0, 2.5, 0.0, 1)
+    _, decision = run((64.0, -14.0, 0.0), (0.0, 15.0), [f1])
+    assert decision.mode == "ll_follower"
+    assert decision.leader_ids == ("F1", "VRR")
+    rho_vrr = math.hypot(85.0 - 70.0, 0.0 + 10.0)
+    assert decision.desired == pytest.approx((11.3, abs(rho_vrr - 11.0) + 0.3))
+
+
+def test_ll_rear_37_when_the_slot_is_beyond_the_line_and_the_leaders_are_close() -> None:
+    # F1 just below-left of R; F2 below F1 with its slot above R: opposite half plane, |R F1| <= 4(D + d).
+    f1 = Peer("F1", 92.0, -8.0, 0.0, 2.5, 0.0, 1)
+    pose = (95.0, -14.0, 0.0)
+    state, decision = run(pose, (-10.0, 0.0), [f1])
+    assert decision.mode == "ll_rear"
+    assert decision.desired == pytest.approx((11.3, 0.3))
+    assert decision.leaders is not None
+    px = decision.leaders[1]
+    # P_x is 2(D+d)+D from F1, perpendicular to F1->F2, on the side away from R.
+    assert math.hypot(px.x - f1.x, px.y - f1.y) == pytest.approx(11.0)
+    assert (px.x - f1.x) * (pose[0] - f1.x) + (px.y - f1.y) * (pose[1] - f1.y) == pytest.approx(0.0, abs=1e-9)
+    assert (px.x - f1.x) * (R.x - f1.x) + (px.y - f1.y) * (R.y - f1.y) < 0.0
+    # The rear route is kept while the robot is still on the wrong side, even once it is safe.
+    _, decision = run((105.0, -10.0, 0.0), (-10.0, 0.0), [f1], state=state)
+    assert decision.mode == "ll_rear"
+    # ... and left once it is on its slot's side of the line F1-R and safe.
+    _, decision = run((80.0, 5.0, 0.0), (-10.0, 0.0), [f1], state=state)
+    assert decision.mode == "vr"
+
+
+def test_no_rear_route_when_the_leaders_are_far_apart() -> None:
+    f1 = Peer("F1", 70.0, -8.0, 0.0, 2.5, 0.0, 1)  # 30 m from R > 4(D + d)
+    _, decision = run((73.0, -14.0, 0.0), (-10.0, 0.0), [f1])
+    assert decision.mode == "ll_follower"
+
+
+def test_ll_safe_38_when_unsafe_with_two_robots() -> None:
+    f1 = Peer("F1", 95.0, -12.0, 0.0, 2.5, 0.0, 1)
+    _, decision = run((96.0, -6.0, 0.0), (0.0, 15.0), [f1])
+    assert decision.mode == "ll_safe"
+    assert set(decision.leader_ids) == {"R", "F1"}
+    assert decision.desired == pytest.approx((11.3, 11.3))
+
+
+def test_a_higher_priority_robot_does_not_yield() -> None:
+    f2 = Peer("F2", 66.0, -12.0, 0.0, 2.5, 0.0, 2)
+    _, decision = run((70.0, -10.0, 0.0), (0.0, 30.0), [f2], priority=1)
+    assert decision.mode == "vr"
+
+
+def test_release_needs_distance_or_an_opening_vr_command() -> None:
+    f1 = Peer("F1", 70.0, -10.0, 0.0, 0.0, 0.0, 1)
+    state, decision = run((64.0, -14.0, 0.0), (0.0, 15.0), [f1])
+    assert decision.mode == "ll_follower"
+    just_out = (70.0 - 8.2, -10.0, 0.0)  # 8.2 m: inside the release margin
+    _, closing = run(just_out, (0.0, 15.0), [f1], state=state, cmd=(2.0, 0.0))
+    assert closing.mode == "ll_follower", "VR tracking would drive straight back in"
+    _, opening = run(just_out, (0.0, 15.0), [f1], state=state, cmd=(-2.0, 0.0))
+    assert opening.mode == "vr"
+    _, far = run((70.0 - 9.0, -10.0, 0.0), (0.0, 15.0), [f1], state=state, cmd=(2.0, 0.0))
+    assert far.mode == "vr"

@@ -1,0 +1,59 @@
+"""The metrics on hand-built trajectories whose answers are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from analysis.metrics import MODE_CODE, MetricParams, Trajectory, summarize
+
+PARAMS = MetricParams(D=3.0, d=1.0, tolerance=0.5)
+
+
+def straight(ticks: int, gaps: np.ndarray) -> Trajectory:
+    """R at x = t, F 15 m behind plus gaps[t] (its slot error)."""
+    t = np.arange(ticks) * 1.0
+    poses = np.zeros((ticks, 2, 3))
+    poses[:, 0, 0] = t
+    poses[:, 1, 0] = t - 15.0 - gaps
+    modes = np.full((ticks, 2), MODE_CODE["vr"])
+    modes[:, 0] = MODE_CODE["lead"]
+    modes[3:5, 1] = MODE_CODE["ll_follower"]
+    return Trajectory(
+        ("R", "F"), 1.0, np.arange(ticks), poses, modes, np.zeros(ticks, dtype=np.int64), {"F": (0.0, 15.0)}
+    )
+
+
+def test_contacts_count_entries_below_2d_and_unsafe_time_counts_ticks() -> None:
+    gaps = np.zeros(10)
+    gaps[2] = -10.0  # 5 m apart: contact (< 6) and unsafe (<= 8)
+    gaps[3] = -8.0  # 7 m: unsafe only
+    gaps[6] = -10.0  # a second contact
+    doc = summarize(straight(10, gaps), PARAMS)
+    assert doc["contacts"] == 2
+    assert doc["unsafe_time"] == pytest.approx(3.0)
+    assert doc["min_separation"] == pytest.approx(5.0)
+    assert doc["min_separation_pair"] == ["F", "R"]
+    assert doc["min_separation_time"] == pytest.approx(2.0)
+
+
+def test_settling_time_final_error_and_modes() -> None:
+    gaps = np.array([5.0, 3.0, 1.0, 0.6, 0.2, 0.9, 0.4, 0.3, 0.1, 0.0])
+    doc = summarize(straight(10, gaps), PARAMS)
+    f = doc["robots"]["F"]
+    assert f["final_error"] == pytest.approx(0.0)
+    assert f["settling_time"] == pytest.approx(6.0)
+    assert f["mode_switches"] == 2
+    assert f["modes_used"] == ["vr", "ll_follower"]
+    assert doc["converged"] is True
+    unconverged = summarize(straight(10, gaps + 1.0), PARAMS)
+    assert unconverged["converged"] is False and unconverged["robots"]["F"]["settling_time"] is None
+
+
+def test_steady_statistics_over_a_window() -> None:
+    gaps = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0, 1.0, -1.0, 1.0])
+    doc = summarize(straight(10, gaps), PARAMS, window=(5.0, 9.0))
+    dx = doc["steady"]["F"]["dx"]
+    assert dx["mean"] == pytest.approx(15.2)
+    assert dx["amplitude"] == pytest.approx(2.0)
+    assert doc["steady"]["F"]["dy"] == {"mean": 0.0, "amplitude": 0.0}

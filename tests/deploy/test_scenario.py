@@ -1,0 +1,144 @@
+"""Scenario files: the bundled ones load, bad ones give one line naming file, key and problem."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.scenario import bundled, load_scenario
+from protocol.errors import FormationError, ScenarioError
+
+COLUMN = bundled("column").read_text()
+
+
+@pytest.mark.parametrize("name", ["column", "line", "robustness", "swarm30"])
+def test_bundled_scenarios_load(name: str) -> None:
+    sc = load_scenario(bundled(name))
+    assert sc.leader.priority == min(r.priority for r in sc.robots)
+
+
+def test_paper_parameters() -> None:
+    sc = load_scenario(bundled("column"))
+    assert (sc.supervisor.D, sc.supervisor.d, sc.supervisor.delta) == (3.0, 1.0, 0.3)
+    assert sc.vss.K == (0.5, 0.5) and sc.vss.Q == (0.01, 0.01) and sc.vss.epsilon == 0.01
+    assert (sc.orientation.lam, sc.orientation.eta1, sc.orientation.eta2) == (0.01, 0.005, 0.05)
+    assert sc.ll.H == (0.1, 0.1) and sc.ll.Lambda == (0.6, 0.6)
+    assert sc.robot("F2").offset == (0.0, 15.0) and sc.robot("F1").pose == (70.0, -10.0, 0.0)
+    assert sc.run.ticks == 20000
+    line = load_scenario(bundled("line"))
+    assert line.robot("F1").offset == (10.0, 0.0) and line.robot("F2").offset == (-10.0, 0.0)
+
+
+def test_overrides_address_robots_by_id() -> None:
+    sc = load_scenario(
+        bundled("column"), ["run.duration=300", "robots.F1.pose=[1, 2, 3]", "gains.vss.K=[1.0, 2.0]"], "fl"
+    )
+    assert sc.run.duration == 300.0
+    assert sc.robot("F1").pose == (1.0, 2.0, 3.0)
+    assert sc.vss.K == (1.0, 2.0)
+    assert {r.controller for r in sc.followers} == {"fl"}
+
+
+BAD = [
+    ("[body]\nD = -3.0", None, "body.D", "must be > 0"),
+    ('[body]\nD = "three"', None, "body.D", "must be a number"),
+    ("[body]\nwidth = 2.0", None, "body.width", "unknown key"),
+    ("[run]\ndt = 0.0", None, "run.dt", "must be > 0"),
+    ("[run]\nseed = 1.5", None, "run.seed", "must be an integer"),
+    ("[gains.vss]\nK = [0.5]", None, "gains.vss.K", "array of 2"),
+    ("[gains.vss]\nepsilon = nan", None, "gains.vss.epsilon", "finite"),
+    ("[gains.foo]\nx = 1", None, "gains.foo", "unknown key"),
+]
+
+
+def write_case(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    return path
+
+
+def patched(section_text: str) -> str:
+    """The column scenario with one section's keys replaced or extended."""
+    header = section_text.split("\n", 1)[0]
+    if header in COLUMN:
+        before, after = COLUMN.split(header, 1)
+        rest = after.split("\n[", 1)
+        body = section_text.split("\n", 1)[1]
+        key = body.split("=")[0].strip()
+        kept = "\n".join(line for line in rest[0].splitlines() if line.split("=")[0].strip() != key)
+        return before + header + "\n" + body + kept + "\n[" + rest[1]
+    return section_text + "\n" + COLUMN
+
+
+@pytest.mark.parametrize(("text", "_", "key", "problem"), BAD)
+def test_bad_values_name_the_key(tmp_path: Path, text: str, _: None, key: str, problem: str) -> None:
+    path = write_case(tmp_path, patched(text))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert info.value.key == key
+    assert problem in info.value.problem
+    assert str(path) in str(info.value)
+
+
+ROBOT_CASES = [
+    (('id = "F2"', 'id = "F1"'), "robots[F1].id", "duplicate id"),
+    (("priority = 2", "priority = 1"), "robots[F2].priority", "duplicate priority"),
+    (("offset = [0.0, 15.0]", "offset = [0.0, 0.0]"), "robots[F2].offset", "r = l = 0"),
+    (
+        ('offset = [0.0, 15.0]\ncontroller = "vss"', 'offset = [10.0, 0.0]\ncontroller = "fl"'),
+        "robots[F2].offset",
+        "l = 0 with controller 'fl'",
+    ),
+    (('role = "leader"', 'role = "boss"'), "robots[R].role", "must be one of"),
+    (("velocity = [2.5, 0.0]", "velocity = [2.5, 0.0]\noffset = [1.0, 1.0]"), "robots[R].offset", "only followers"),
+    (("pose = [50.0, -15.0, 0.0]", "pose = [50.0, -15.0]"), "robots[F2].pose", "array of 3"),
+    (("priority = 0", "priority = 5"), "robots[R].priority", "highest priority"),
+    (
+        ('controller = "vss"\n\n[[robots]]\nid = "F2"', 'controller = "pid"\n\n[[robots]]\nid = "F2"'),
+        "robots[F1].controller",
+        "must be one of",
+    ),
+]
+
+
+@pytest.mark.parametrize(("edit", "key", "problem"), ROBOT_CASES)
+def test_bad_robots_name_the_key(tmp_path: Path, edit: tuple[str, str], key: str, problem: str) -> None:
+    old, new = edit
+    assert old in COLUMN
+    path = write_case(tmp_path, COLUMN.replace(old, new, 1) if old != 'id = "F2"' else _rename_last(old, new))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert (info.value.key, problem in info.value.problem) == (key, True), str(info.value)
+
+
+def _rename_last(old: str, new: str) -> str:
+    head, _, tail = COLUMN.rpartition(old)
+    return head + new + tail
+
+
+def test_bad_override_and_bad_toml(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match=r"run\.duration: must be a number"):
+        load_scenario(bundled("column"), ["run.duration=abc"])
+    with pytest.raises(ScenarioError, match=r"robots\.F9: no entry with id"):
+        load_scenario(bundled("column"), ["robots.F9.pose=[0,0,0]"])
+    with pytest.raises(ScenarioError, match="invalid TOML"):
+        load_scenario(write_case(tmp_path, "[run\nduration = 1"))
+    with pytest.raises(ScenarioError, match="no such file"):
+        load_scenario(tmp_path / "missing.toml")
+    assert issubclass(ScenarioError, FormationError) and issubclass(ScenarioError, ValueError)
+
+
+def test_cli_prints_one_line_and_exits_2(tmp_path: Path) -> None:
+    path = write_case(tmp_path, patched("[body]\nD = -3.0"))
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "simulate", str(path)], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(path) in lines[0] and "body.D" in lines[0] and "must be > 0" in lines[0]
+    assert "Traceback" not in proc.stderr

@@ -139,7 +139,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         others = [p for p in peers if p.id != reference.id]
         e_theta = wrap_angle(pose[2] - reference.theta)
         sup_state, decision = decide(
-            cfg.supervisor, sup_state, pose, cfg.priority, cfg.offset, reference, others, e_theta, vr_cmd
+            cfg.supervisor, sup_state, pose, cfg.priority, cfg.offset, reference, others, e_theta, vr_cmd, obs.t
         )
         mode, leaders, reason = decision.mode, decision.leader_ids, decision.reason
         theta_integral = theta_integral if state.mode == "orientation" and mode == "orientation" else 0.0

@@ -26,7 +26,8 @@ class SupervisorParams:
     orientation_enter: float = math.pi / 2
     orientation_exit: float = math.radians(60.0)
     release_margin: float = 0.5
-    lookahead: float = 0.0
+    lookahead: float = 1.0
+    min_dwell: float = 1.0
 
     @property
     def unsafe_distance(self) -> float:
@@ -67,6 +68,7 @@ class SupervisorState:
     mode: str = "vr"
     conflicts: tuple[str, ...] = ()
     rear_id: str = ""
+    since: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,17 +83,21 @@ class Decision:
         return () if self.leaders is None else (self.leaders[0].name, self.leaders[1].name)
 
 
-_VR_STATE = SupervisorState("vr")
 _VR_DECISION = Decision("vr", "no conflict")
-_ORIENTATION_STATE = SupervisorState("orientation")
 
 
-def _tracking(params: SupervisorParams, state: SupervisorState, e_theta: float) -> tuple[SupervisorState, Decision]:
+def _tracking(
+    params: SupervisorParams, state: SupervisorState, e_theta: float, t: float
+) -> tuple[SupervisorState, Decision]:
     """No conflict: orientation tracking while |e_theta| is large (with hysteresis), else VR tracking."""
     abs_e = abs(e_theta)
     if abs_e >= params.orientation_enter or (state.mode == "orientation" and abs_e > params.orientation_exit):
-        return _ORIENTATION_STATE, Decision("orientation", f"heading error {math.degrees(e_theta):.0f} deg")
-    return _VR_STATE, _VR_DECISION
+        mode, decision = "orientation", Decision("orientation", f"heading error {math.degrees(e_theta):.0f} deg")
+    else:
+        mode, decision = "vr", _VR_DECISION
+    if state.mode == mode and not state.conflicts and not state.rear_id:
+        return state, decision
+    return SupervisorState(mode, since=t), decision
 
 
 def _side(ax: float, ay: float, bx: float, by: float, px: float, py: float) -> float:
@@ -120,8 +126,9 @@ def decide(
     peers: Sequence[Peer],
     e_theta: float,
     tracking_command: Vec2,
+    t: float = 0.0,
 ) -> tuple[SupervisorState, Decision]:
-    """One supervisor step for a follower. `peers` excludes the reference.
+    """One supervisor step for a follower at time t. `peers` excludes the reference.
 
     `tracking_command` is what the VR law would command now; it is used to decide whether a conflict
     is over (the robot may go back to VR tracking only if that does not close in again).
@@ -131,6 +138,8 @@ def decide(
     core = unsafe + params.D
     x, y = pose[0], pose[1]
 
+    # An avoidance mode is kept for at least min_dwell: a heading-dependent VR prediction must not chatter.
+    dwelling = state.mode.startswith("ll_") and t - state.since < params.min_dwell
     # Conflicts: higher-priority robots within the unsafe distance; lower-priority ones yield to us.
     conflicts: list[tuple[float, Peer]] = []
     for peer in (reference, *peers):
@@ -140,18 +149,28 @@ def decide(
         if rho <= unsafe:
             conflicts.append((rho, peer))
             continue
-        held = peer.id in state.conflicts and rho <= unsafe + params.release_margin
+        held = peer.id in state.conflicts
+        if held and dwelling:
+            conflicts.append((rho, peer))
+            continue
         if not held and params.lookahead == 0.0:
             continue
         closing = _closing_rate(pose, tracking_command, peer)
-        if rho + min(0.0, closing) * params.lookahead <= unsafe or (held and closing < 0.0):
-            # Hysteresis: a conflict is released only once VR tracking would not close in again.
+        # Predict with the motion the robot will really make: VR tracking, or standing still while it turns.
+        closing_now = _closing_rate(pose, (0.0, 0.0), peer) if state.mode == "orientation" else closing
+        worst = min(0.0, closing_now)
+        # Release needs VR tracking to stay clear by release_margin over the lookahead: hysteresis.
+        keep = held and closing < 0.0 and rho + closing * params.lookahead <= unsafe + params.release_margin
+        if rho + worst * params.lookahead <= unsafe or keep:
             conflicts.append((rho, peer))
     conflicts.sort(key=lambda item: (item[0], item[1].id))
+    # Only robots that are really within 2(D + d) make a second conflict: predicted or held ones alone
+    # would park the robot in ll_safe between two robots it merely expects to meet.
+    actual = [item for item in conflicts if item[0] <= unsafe]
     conflict_ids = tuple(peer.id for _, peer in conflicts)
 
     if not conflicts and state.mode != "ll_rear":
-        return _tracking(params, state, e_theta)
+        return _tracking(params, state, e_theta, t)
 
     slot_x, slot_y = desired_slot(reference.x, reference.y, reference.theta, r, l)
     slot_vx, slot_vy = slot_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, r, l)
@@ -183,12 +202,13 @@ def decide(
         if rear_peer is not None and (
             opposite_side(rear_peer) or math.hypot(x - rear_peer.x, y - rear_peer.y) <= unsafe
         ):
-            others = [p for _, p in conflicts if p.id != rear_peer.id]
+            others = [p for _, p in actual if p.id != rear_peer.id]
             if not others:
-                return SupervisorState("ll_rear", conflict_ids, rear_peer.id), rear_decision(rear_peer)
+                since = state.since
+                return SupervisorState("ll_rear", conflict_ids, rear_peer.id, since), rear_decision(rear_peer)
 
-    if len(conflicts) >= 2:
-        (_, first), (_, second) = conflicts[0], conflicts[1]
+    if len(actual) >= 2:
+        (_, first), (_, second) = actual[0], actual[1]
         decision = Decision(
             "ll_safe",
             f"unsafe with {first.id} and {second.id}: keep clear of both",
@@ -196,7 +216,7 @@ def decide(
             (params.clearance, params.clearance),
         )
     elif conflicts:
-        _, peer = conflicts[0]
+        _, peer = (actual or conflicts)[0]
         if peer.id == reference.id:
             decision = Decision(
                 "ll_reference",
@@ -215,6 +235,7 @@ def decide(
                 (params.clearance, abs(rho_vrr - core) + params.delta),
             )
     else:
-        return _tracking(params, state, e_theta)
+        return _tracking(params, state, e_theta, t)
     rear_id = decision.leaders[0].name if decision.mode == "ll_rear" and decision.leaders else ""
-    return SupervisorState(decision.mode, conflict_ids, rear_id), decision
+    since = state.since if decision.mode == state.mode else t
+    return SupervisorState(decision.mode, conflict_ids, rear_id, since), decision

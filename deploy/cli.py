@@ -63,11 +63,12 @@ def format_summary(doc: dict[str, Any]) -> str:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from deploy.scenario import load_scenario
+    from deploy.scenario import bundled, load_scenario
     from deploy.simulate import simulate
 
     window = _window(args.window)
-    scenario = load_scenario(args.scenario, args.set or (), args.controller)
+    path = args.scenario if args.scenario is not None else bundled("column")
+    scenario = load_scenario(path, args.set or (), args.controller)
     result = simulate(scenario)
     doc = result.summary(window)
     if args.json:
@@ -81,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run a scenario in this process and print its summary")
-    sim.add_argument("scenario", help="scenario TOML file")
+    sim.add_argument("scenario", nargs="?", help="scenario TOML file (default: the bundled column scenario)")
     sim.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
     sim.add_argument("--json", action="store_true", help="print the summary as one JSON document")
     sim.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
@@ -100,6 +101,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # The reader went away (formation simulate | head): not an error of ours.
+        sys.stderr.close()
+        return 0
     return code
 
 

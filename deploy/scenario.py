@@ -127,7 +127,7 @@ def parse_value(text: str) -> Any:
 
 
 def apply_override(doc: dict[str, Any], source: str, assignment: str) -> None:
-    """Apply KEY=VALUE to the raw document; list tables are addressed by id (robots.F1.offset)."""
+    """Apply KEY=VALUE to the raw document; list tables are addressed by id or robot (robots.F1.offset)."""
     if "=" not in assignment:
         raise ScenarioError(source, assignment, "--set needs KEY=VALUE")
     dotted, text = assignment.split("=", 1)
@@ -138,7 +138,7 @@ def apply_override(doc: dict[str, Any], source: str, assignment: str) -> None:
     for depth, part in enumerate(parts[:-1]):
         key = ".".join(parts[: depth + 1])
         if isinstance(node, list):
-            match = [item for item in node if isinstance(item, dict) and item.get("id") == part]
+            match = [item for item in node if isinstance(item, dict) and part in (item.get("id"), item.get("robot"))]
             if not match:
                 raise ScenarioError(source, key, f"no entry with id {part!r}")
             node = match[0]
@@ -335,6 +335,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         orientation_exit=math.radians(exit_),
         release_margin=sup_t.number("release_margin", SupervisorParams().release_margin, low=0.0),
         lookahead=sup_t.number("lookahead", SupervisorParams().lookahead, low=0.0),
+        min_dwell=sup_t.number("min_dwell", SupervisorParams().min_dwell, low=0.0),
     )
     sup_t.finish()
 

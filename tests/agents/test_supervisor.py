@@ -10,12 +10,13 @@ from agents.geometry import desired_slot
 from agents.supervisor import Peer, SupervisorParams, SupervisorState, decide
 
 FRESH = SupervisorState()
-P = SupervisorParams()  # D = 3, d = 1, delta = 0.3: unsafe at 8, clearance 11.3
+# The paper's rules: D = 3, d = 1, delta = 0.3 (unsafe at 8, clearance 11.3), no lookahead, no dwell.
+P = SupervisorParams(lookahead=0.0, min_dwell=0.0)
 R = Peer("R", 100.0, 0.0, 0.0, 2.5, 0.0, 0)
 
 
-def run(pose, offset, peers=(), state=FRESH, e_theta=0.0, priority=2, cmd=(2.5, 0.0)):  # type: ignore[no-untyped-def]
-    return decide(P, state, pose, priority, offset, R, list(peers), e_theta, cmd)
+def run(pose, offset, peers=(), state=FRESH, e_theta=0.0, priority=2, cmd=(2.5, 0.0), params=P, t=0.0):  # type: ignore[no-untyped-def]
+    return decide(params, state, pose, priority, offset, R, list(peers), e_theta, cmd, t)
 
 
 def test_thresholds_follow_the_paper() -> None:
@@ -111,3 +112,47 @@ def test_release_needs_distance_or_an_opening_vr_command() -> None:
     assert opening.mode == "vr"
     _, far = run((70.0 - 9.0, -10.0, 0.0), (0.0, 15.0), [f1], state=state, cmd=(2.0, 0.0))
     assert far.mode == "vr"
+
+
+BEYOND = SupervisorParams()  # the defaults: 1 s lookahead, 1 s minimum dwell
+
+
+def test_lookahead_enters_before_the_unsafe_distance() -> None:
+    f1 = Peer("F1", 70.0, -10.0, 0.0, 0.0, 0.0, 1)
+    pose = (58.0, -10.0, 0.0)  # 12 m behind F1, driving at it at 5 m/s: 7 m within 1 s
+    _, paper = run(pose, (0.0, 15.0), [f1], cmd=(5.0, 0.0))
+    assert paper.mode == "vr"
+    _, early = run(pose, (0.0, 15.0), [f1], cmd=(5.0, 0.0), params=BEYOND)
+    assert early.mode == "ll_follower"
+    _, away = run(pose, (0.0, 15.0), [f1], cmd=(-5.0, 0.0), params=BEYOND)
+    assert away.mode == "vr"
+
+
+def test_lookahead_while_turning_on_the_spot_uses_the_standstill() -> None:
+    f1 = Peer("F1", 70.0, -10.0, math.pi, 6.0, 0.0, 1)  # F1 drives at us at 6 m/s
+    pose = (58.0, -10.0, 0.0)
+    turning = SupervisorState("orientation")
+    # The VR command would flee at 7 m/s, but an orientation-tracking robot stands still.
+    _, fleeing = run(pose, (0.0, 15.0), [f1], cmd=(-7.0, 0.0), params=BEYOND)
+    assert fleeing.mode == "vr"
+    _, decision = run(pose, (0.0, 15.0), [f1], cmd=(-7.0, 0.0), params=BEYOND, state=turning, e_theta=2.0)
+    assert decision.mode == "ll_follower"
+
+
+def test_minimum_dwell_keeps_an_avoidance_mode() -> None:
+    f1 = Peer("F1", 70.0, -10.0, 0.0, 0.0, 0.0, 1)
+    state, decision = run((64.0, -14.0, 0.0), (0.0, 15.0), [f1], params=BEYOND, t=10.0)
+    assert decision.mode == "ll_follower" and state.since == 10.0
+    clear = (55.0, -10.0, 0.0)  # 15 m away, VR opening
+    _, early = run(clear, (0.0, 15.0), [f1], state=state, cmd=(-2.0, 0.0), params=BEYOND, t=10.5)
+    assert early.mode == "ll_follower"
+    _, late = run(clear, (0.0, 15.0), [f1], state=state, cmd=(-2.0, 0.0), params=BEYOND, t=11.1)
+    assert late.mode == "vr"
+
+
+def test_ll_safe_needs_two_robots_really_within_the_unsafe_distance() -> None:
+    f1 = Peer("F1", 95.0, -14.0, 0.0, 0.0, 0.0, 1)
+    pose = (96.0, -5.0, -math.pi / 2)  # 6.4 m from R; 9.1 m from F1, closing at 5 m/s
+    state, decision = run(pose, (0.0, 15.0), [f1], cmd=(5.0, 0.0), params=BEYOND)
+    assert state.conflicts == ("R", "F1")
+    assert decision.mode == "ll_reference"

@@ -143,3 +143,10 @@ def test_cli_json_document_has_the_documented_fields() -> None:
     assert doc["duration"] == 100.0 and doc["ticks"] == 10000 and doc["scenario"] == "line"
     assert set(doc["robots"]["F2"]) == {"final_error", "settling_time", "mode_switches", "modes_used", "status"}
     assert set(doc["steady"]["F1"]) == {"dx", "dy", "dtheta"}
+
+
+@pytest.mark.parametrize(("name", "mode"), [("column", "ll_follower"), ("line", "ll_rear")])
+def test_the_paper_rules_alone_also_reproduce_section_5_1(name: str, mode: str) -> None:
+    doc = simulate(scenario(name, "supervisor.lookahead=0", "supervisor.min_dwell=0")).summary()
+    assert doc["contacts"] == 0 and doc["converged"]
+    assert mode in doc["robots"]["F2"]["modes_used"]

@@ -1,0 +1,56 @@
+"""Wall time of `formation simulate deploy/scenarios/column.toml` (200 s simulated), with its ceiling.
+
+    python bench/speed.py [--repeat 5]
+
+Reports the best of N end-to-end runs of the real command (process start, imports, simulation,
+metrics, printing), the in-process simulation rate, and in the same run the rate of a bare loop that
+only integrates the same robots with the world's integrator and no control (the physics ceiling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+
+from deploy.scenario import bundled, load_scenario
+from deploy.simulate import initial_state, simulate
+from world.model import integrate
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeat", type=int, default=5)
+    args = parser.parse_args()
+    path = bundled("column")
+    walls = []
+    for _ in range(args.repeat):
+        started = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", str(path)], check=True, capture_output=True)
+        walls.append(time.perf_counter() - started)
+    sc = load_scenario(path)
+    sim = min(simulate(sc).wall_time for _ in range(args.repeat))
+    world = sc.world_params()
+    commands = {r.id: (2.5, 0.01) for r in sc.robots}
+    bare = []
+    for _ in range(args.repeat):
+        state = initial_state(sc)
+        started = time.perf_counter()
+        for _ in range(sc.run.ticks):
+            state = integrate(world, state, commands)
+        bare.append(time.perf_counter() - started)
+    ticks = sc.run.ticks
+    print(f"formation simulate column.toml ({sc.run.duration:g} s simulated, {ticks} ticks, {len(sc.robots)} robots)")
+    print(
+        f"  end-to-end wall (best of {args.repeat}): {min(walls):.2f} s"
+        f"   (median {sorted(walls)[len(walls) // 2]:.2f} s)"
+    )
+    print(f"  in-process simulation: {sim:.2f} s = {ticks / sim:,.0f} ticks/s")
+    print(f"  ceiling, integration only: {min(bare):.3f} s = {ticks / min(bare):,.0f} ticks/s")
+    print(f"  ratio simulation / ceiling: {min(bare) / sim:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

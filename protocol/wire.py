@@ -1,0 +1,190 @@
+"""The msgpack wire format: one encoder and one validating decoder per message.
+
+Every payload is a msgpack map with `version` and `type`. Decoders treat their input as untrusted:
+bounded sizes, exact types, finite numbers, known modes; anything else raises `DecodeError`, which a
+process counts and drops. A decoder never raises anything else.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+
+from protocol.errors import DecodeError
+from protocol.messages import MODES, Broadcast, Command, Event, Observation
+
+VERSION = 1
+MAX_PAYLOAD = 1 << 20
+MAX_NEIGHBOURS = 1024
+MAX_LEADERS = 8
+MAX_TEXT = 256
+MAX_COORD = 1e9
+MAX_TICK = 1 << 53
+
+_UNPACK_LIMITS = {
+    "max_str_len": 4096,
+    "max_bin_len": 0,
+    "max_array_len": MAX_NEIGHBOURS,
+    "max_map_len": 64,
+    "max_ext_len": 0,
+}
+
+
+def _pose_map(b: Broadcast) -> dict[str, Any]:
+    return {
+        "id": b.id,
+        "tick": b.tick,
+        "t": b.t,
+        "x": b.x,
+        "y": b.y,
+        "theta": b.theta,
+        "v": b.v,
+        "omega": b.omega,
+        "priority": b.priority,
+        "mode": b.mode,
+        "leaders": list(b.leaders),
+    }
+
+
+def encode_broadcast(b: Broadcast) -> bytes:
+    return _pack({"version": VERSION, "type": "pose", **_pose_map(b)})
+
+
+def encode_command(c: Command) -> bytes:
+    return _pack(
+        {"version": VERSION, "type": "cmd", "id": c.id, "tick": c.tick, "v": c.v, "omega": c.omega, "mode": c.mode}
+    )
+
+
+def encode_observation(o: Observation) -> bytes:
+    return _pack(
+        {
+            "version": VERSION,
+            "type": "obs",
+            "id": o.id,
+            "tick": o.tick,
+            "t": o.t,
+            "x": o.x,
+            "y": o.y,
+            "theta": o.theta,
+            "neighbours": [_pose_map(b) for b in o.neighbours],
+        }
+    )
+
+
+def encode_event(e: Event) -> bytes:
+    return _pack({"version": VERSION, "type": "event", "kind": e.kind, "t": e.t, "robot": e.robot, "detail": e.detail})
+
+
+def _pack(doc: dict[str, Any]) -> bytes:
+    data: bytes = msgpack.packb(doc, use_bin_type=True)
+    return data
+
+
+def decode_broadcast(data: bytes) -> Broadcast:
+    doc = _envelope(data, "pose")
+    return _broadcast(doc, "")
+
+
+def decode_command(data: bytes) -> Command:
+    doc = _envelope(data, "cmd")
+    return Command(_text(doc, "id"), _tick(doc, "tick"), _number(doc, "v"), _number(doc, "omega"), _mode(doc))
+
+
+def decode_observation(data: bytes) -> Observation:
+    doc = _envelope(data, "obs")
+    raw = doc.get("neighbours")
+    if not isinstance(raw, list):
+        raise DecodeError("neighbours: must be an array")
+    neighbours = tuple(_broadcast(_as_map(item, f"neighbours[{i}]"), f"neighbours[{i}].") for i, item in enumerate(raw))
+    return Observation(
+        _text(doc, "id"),
+        _tick(doc, "tick"),
+        _number(doc, "t"),
+        _number(doc, "x"),
+        _number(doc, "y"),
+        _number(doc, "theta"),
+        neighbours,
+    )
+
+
+def decode_event(data: bytes) -> Event:
+    doc = _envelope(data, "event")
+    return Event(
+        _text(doc, "kind"), _number(doc, "t"), _text(doc, "robot", allow_empty=True), _text(doc, "detail", True)
+    )
+
+
+def _envelope(data: bytes, kind: str) -> dict[str, Any]:
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise DecodeError(f"payload must be bytes, got {type(data).__name__}")
+    if len(data) > MAX_PAYLOAD:
+        raise DecodeError(f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD}")
+    try:
+        doc = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, **_UNPACK_LIMITS)
+    except Exception as exc:  # msgpack raises many types on hostile input; all mean "not a message"
+        raise DecodeError(f"not msgpack: {type(exc).__name__}") from None
+    doc = _as_map(doc, "payload")
+    if doc.get("version") != VERSION or isinstance(doc.get("version"), bool):
+        raise DecodeError(f"version: expected {VERSION}, got {doc.get('version')!r:.40}")
+    if doc.get("type") != kind:
+        raise DecodeError(f"type: expected {kind!r}, got {doc.get('type')!r:.40}")
+    return doc
+
+
+def _as_map(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise DecodeError(f"{where}: must be a map")
+    return value
+
+
+def _broadcast(doc: dict[str, Any], where: str) -> Broadcast:
+    leaders = doc.get("leaders")
+    if not isinstance(leaders, list) or len(leaders) > MAX_LEADERS or not all(isinstance(s, str) for s in leaders):
+        raise DecodeError(f"{where}leaders: must be an array of at most {MAX_LEADERS} strings")
+    return Broadcast(
+        _text(doc, "id", where=where),
+        _tick(doc, "tick", where),
+        _number(doc, "t", where),
+        _number(doc, "x", where),
+        _number(doc, "y", where),
+        _number(doc, "theta", where),
+        _number(doc, "v", where),
+        _number(doc, "omega", where),
+        _tick(doc, "priority", where),
+        _mode(doc, where),
+        tuple(s[:MAX_TEXT] for s in leaders),
+    )
+
+
+def _number(doc: dict[str, Any], key: str, where: str = "") -> float:
+    value = doc.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise DecodeError(f"{where}{key}: must be a number")
+    value = float(value)
+    if not math.isfinite(value) or abs(value) > MAX_COORD:
+        raise DecodeError(f"{where}{key}: must be finite and within {MAX_COORD:g}")
+    return value
+
+
+def _tick(doc: dict[str, Any], key: str, where: str = "") -> int:
+    value = doc.get(key)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < MAX_TICK:
+        raise DecodeError(f"{where}{key}: must be an integer in [0, 2^53)")
+    return value
+
+
+def _text(doc: dict[str, Any], key: str, allow_empty: bool = False, where: str = "") -> str:
+    value = doc.get(key)
+    if not isinstance(value, str) or len(value) > MAX_TEXT or (not value and not allow_empty):
+        raise DecodeError(f"{where}{key}: must be a {'' if allow_empty else 'non-empty '}string of at most {MAX_TEXT}")
+    return value
+
+
+def _mode(doc: dict[str, Any], where: str = "") -> str:
+    value = doc.get("mode")
+    if value not in MODES:
+        raise DecodeError(f"{where}mode: must be one of {', '.join(MODES)}")
+    return str(value)

@@ -1,0 +1,153 @@
+"""Every message round-trips, and hostile bytes only ever raise DecodeError."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol.errors import DecodeError
+from protocol.keys import FleetKeys
+from protocol.messages import Broadcast, Command, Event, Observation
+from protocol.wire import (
+    decode_broadcast,
+    decode_command,
+    decode_event,
+    decode_observation,
+    encode_broadcast,
+    encode_command,
+    encode_event,
+    encode_observation,
+)
+
+B = Broadcast("F1", 12, 0.12, 70.5, -10.0, 0.25, 2.5, -0.1, 1, "ll_follower", ("F1", "VRR"))
+CODECS = [
+    (B, encode_broadcast, decode_broadcast),
+    (Command("F2", 7, 1.5, -0.3, "vr"), encode_command, decode_command),
+    (Observation("F2", 13, 0.13, 50.0, -15.0, 3.0, (B, B)), encode_observation, decode_observation),
+    (Event("mode", 1.5, "F2", "vr -> ll_follower: unsafe with follower F1"), encode_event, decode_event),
+]
+DECODERS = [decode_broadcast, decode_command, decode_observation, decode_event]
+
+
+@pytest.mark.parametrize(("message", "encode", "decode"), CODECS)
+def test_round_trip(message, encode, decode) -> None:  # type: ignore[no-untyped-def]
+    assert decode(encode(message)) == message
+
+
+def test_payloads_are_plain_msgpack_maps() -> None:
+    doc = msgpack.unpackb(encode_broadcast(B))
+    assert doc["version"] == 1 and doc["type"] == "pose" and doc["x"] == 70.5 and doc["leaders"] == ["F1", "VRR"]
+
+
+def tamper(**changes: object) -> bytes:
+    doc = msgpack.unpackb(encode_command(Command("F2", 7, 1.5, -0.3, "vr")))
+    doc.update(changes)
+    return msgpack.packb(doc)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"v": math.nan},
+        {"v": math.inf},
+        {"omega": "fast"},
+        {"tick": -1},
+        {"tick": True},
+        {"mode": "dance"},
+        {"version": 2},
+        {"version": True},
+        {"type": "pose"},
+        {"id": ""},
+        {"id": 5},
+        {"v": 1e300},
+    ],
+)
+def test_invalid_fields_are_rejected(changes: dict[str, object]) -> None:
+    with pytest.raises(DecodeError):
+        decode_command(tamper(**changes))
+
+
+def test_huge_arrays_are_rejected() -> None:
+    doc = msgpack.unpackb(encode_observation(Observation("F2", 1, 0.0, 0.0, 0.0, 0.0)))
+    doc["neighbours"] = [0] * 100_000
+    with pytest.raises(DecodeError):
+        decode_observation(msgpack.packb(doc))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=2048))
+def test_random_bytes_never_escape_as_anything_but_decode_error(data: bytes) -> None:
+    for decode in DECODERS:
+        with contextlib.suppress(DecodeError):
+            decode(data)
+
+
+values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=20)
+    | st.binary(max_size=20),
+    lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=8), children, max_size=5),
+    max_leaves=30,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.dictionaries(
+        st.sampled_from(
+            [
+                "version",
+                "type",
+                "id",
+                "tick",
+                "t",
+                "x",
+                "v",
+                "mode",
+                "neighbours",
+                "leaders",
+                "priority",
+                "omega",
+                "theta",
+                "y",
+                "kind",
+                "robot",
+                "detail",
+            ]
+        ),
+        values,
+        max_size=14,
+    )
+)
+def test_wrong_types_never_escape(doc: dict[str, object]) -> None:
+    kinds = {decode_broadcast: "pose", decode_command: "cmd", decode_observation: "obs", decode_event: "event"}
+    for decode, kind in kinds.items():
+        # With a valid envelope too, so that the field checks themselves are exercised.
+        for candidate in (doc, {**doc, "version": 1, "type": kind}):
+            try:
+                message = decode(msgpack.packb(candidate, use_bin_type=True))
+            except DecodeError:
+                continue
+            for field in ("v", "omega", "x", "y", "t"):
+                assert math.isfinite(getattr(message, field, 0.0))
+
+
+def test_keys() -> None:
+    keys = FleetKeys()
+    assert keys.pose("F1") == "formation/default/robot/F1/pose"
+    assert keys.cmd("F1") == "formation/default/robot/F1/cmd"
+    assert keys.obs("F1") == "formation/default/world/F1/obs"
+    assert keys.truth == "formation/default/world/truth"
+    assert keys.event("mode") == "formation/default/event/mode"
+    assert keys.alive("F1") == "formation/default/alive/F1"
+    assert FleetKeys("lab2").everything == "formation/lab2/**"
+    with pytest.raises(ValueError):
+        FleetKeys("bad/fleet")

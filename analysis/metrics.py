@@ -58,8 +58,8 @@ def wrap(angles: FloatArray) -> FloatArray:
     return wrapped
 
 
-def slot_errors(traj: Trajectory, rid: str) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """dx = x_r - x_i, dy = y_r - y_i, dtheta = theta_r - theta_i for follower rid, and its slot error."""
+def slot_errors(traj: Trajectory, rid: str) -> tuple[FloatArray, FloatArray]:
+    """(dx, dy, dtheta) = reference pose - follower pose per tick for follower rid, and its slot error."""
     i = traj.ids.index(rid)
     rows = np.arange(len(traj.ticks))
     ref = traj.poses[rows, traj.reference]
@@ -71,7 +71,7 @@ def slot_errors(traj: Trajectory, rid: str) -> tuple[FloatArray, FloatArray, Flo
     error = np.hypot(own[:, 0] - slot_x, own[:, 1] - slot_y)
     delta = ref - own
     delta[:, 2] = wrap(delta[:, 2])
-    return delta, error, ref
+    return delta, error
 
 
 def pair_distances(poses: FloatArray) -> tuple[FloatArray, list[tuple[int, int]]]:
@@ -129,7 +129,7 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
         }
         if rid in traj.offsets:
             follower_rows = traj.reference != k
-            delta, error, _ = slot_errors(traj, rid)
+            delta, error = slot_errors(traj, rid)
             final = float(error[-1])
             entry["final_error"] = final
             if final <= params.tolerance:

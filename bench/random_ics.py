@@ -48,8 +48,10 @@ def trial(args: tuple[str, int, int, float, list[str]]) -> dict[str, Any]:
         + [f"robots.{f.id}.pose=[{p[0]!r}, {p[1]!r}, {p[2]!r}]" for f, p in zip(base.followers, poses, strict=True)]
         + extra
     )
-    summary = simulate(load_scenario(bundled(formation), overrides)).summary()
+    result = simulate(load_scenario(bundled(formation), overrides))
+    summary = result.summary()
     return {
+        "max_speed": float(abs(result.commands[:, :, 0]).max()),
         "formation": formation,
         "trial": index,
         "poses": poses,
@@ -75,14 +77,16 @@ def main() -> int:
     started = time.perf_counter()
     with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
         results = list(pool.map(trial, work, chunksize=4))
-    print(f"{'formation':<10}{'trials':>7}{'contact-free':>14}{'converged':>11}{'both':>7}")
+    print(f"{'formation':<10}{'trials':>7}{'contact-free':>14}{'converged':>11}{'both':>7}{'max |v| median/max':>21}")
     for formation in args.formations:
         rows = [r for r in results if r["formation"] == formation]
         free = sum(r["contacts"] == 0 for r in rows)
         conv = sum(r["converged"] for r in rows)
         both = sum(r["contacts"] == 0 and r["converged"] for r in rows)
+        speeds = sorted(r["max_speed"] for r in rows)
         print(
             f"{formation:<10}{len(rows):>7}{free / len(rows):>13.0%}{conv / len(rows):>11.0%}{both / len(rows):>7.0%}"
+            f"{speeds[len(speeds) // 2]:>11.1f} / {speeds[-1]:.1f} m/s"
         )
         for r in rows:
             if r["contacts"] or not r["converged"]:

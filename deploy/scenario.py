@@ -24,6 +24,8 @@ from world.model import ChannelParams, Perturbation, WorldParams
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 SCENARIO_DIR = "scenarios"
+# Defaults come from the dataclasses themselves, so each default lives in one place.
+_SUPERVISOR, _VSS, _ORIENTATION, _LL, _FL = SupervisorParams(), VssGains(), OrientationGains(), LLGains(), FlGains()
 _PERTURBATION = Perturbation(robot="")
 
 
@@ -323,8 +325,10 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
     body.finish()
 
     sup_t = top.table("supervisor")
-    enter = sup_t.number("orientation_enter_deg", 90.0, low=0.0, high=180.0, strict_low=True)
-    exit_ = sup_t.number("orientation_exit_deg", 60.0, low=0.0, high=180.0)
+    enter = sup_t.number(
+        "orientation_enter_deg", math.degrees(_SUPERVISOR.orientation_enter), low=0.0, high=180.0, strict_low=True
+    )
+    exit_ = sup_t.number("orientation_exit_deg", math.degrees(_SUPERVISOR.orientation_exit), low=0.0, high=180.0)
     if exit_ > enter:
         raise sup_t.fail("orientation_exit_deg", f"must be <= orientation_enter_deg ({enter:g}), got {exit_:g}")
     supervisor = SupervisorParams(
@@ -333,9 +337,9 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         delta=delta,
         orientation_enter=math.radians(enter),
         orientation_exit=math.radians(exit_),
-        release_margin=sup_t.number("release_margin", SupervisorParams().release_margin, low=0.0),
-        lookahead=sup_t.number("lookahead", SupervisorParams().lookahead, low=0.0),
-        min_dwell=sup_t.number("min_dwell", SupervisorParams().min_dwell, low=0.0),
+        release_margin=sup_t.number("release_margin", _SUPERVISOR.release_margin, low=0.0),
+        lookahead=sup_t.number("lookahead", _SUPERVISOR.lookahead, low=0.0),
+        min_dwell=sup_t.number("min_dwell", _SUPERVISOR.min_dwell, low=0.0),
     )
     sup_t.finish()
 
@@ -343,36 +347,36 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
     vss = _with_finish(
         gains.table("vss"),
         lambda t: VssGains(
-            K=_pair(t.vector("K", 2, VssGains().K, low=0.0)),
-            Q=_pair(t.vector("Q", 2, VssGains().Q, low=0.0)),
-            epsilon=t.number("epsilon", VssGains().epsilon, low=0.0, strict_low=True),
+            K=_pair(t.vector("K", 2, _VSS.K, low=0.0)),
+            Q=_pair(t.vector("Q", 2, _VSS.Q, low=0.0)),
+            epsilon=t.number("epsilon", _VSS.epsilon, low=0.0, strict_low=True),
         ),
     )
     orientation = _with_finish(
         gains.table("orientation"),
         lambda t: OrientationGains(
-            lam=t.number("lambda", OrientationGains().lam, low=0.0),
-            eta1=t.number("eta1", OrientationGains().eta1, low=0.0),
-            eta2=t.number("eta2", OrientationGains().eta2, low=0.0),
-            epsilon=t.number("epsilon", OrientationGains().epsilon, low=0.0, strict_low=True),
+            lam=t.number("lambda", _ORIENTATION.lam, low=0.0),
+            eta1=t.number("eta1", _ORIENTATION.eta1, low=0.0),
+            eta2=t.number("eta2", _ORIENTATION.eta2, low=0.0),
+            epsilon=t.number("epsilon", _ORIENTATION.epsilon, low=0.0, strict_low=True),
         ),
     )
     ll = _with_finish(
         gains.table("ll"),
         lambda t: LLGains(
-            H=_pair(t.vector("H", 2, LLGains().H, low=0.0)),
-            Lambda=_pair(t.vector("Lambda", 2, LLGains().Lambda, low=0.0)),
-            epsilon=t.number("epsilon", LLGains().epsilon, low=0.0, strict_low=True),
-            singular_sin=t.number("singular_sin", LLGains().singular_sin, low=0.0, high=1.0, strict_low=True),
-            singular_damping=t.number("singular_damping", LLGains().singular_damping, low=0.0, strict_low=True),
+            H=_pair(t.vector("H", 2, _LL.H, low=0.0)),
+            Lambda=_pair(t.vector("Lambda", 2, _LL.Lambda, low=0.0)),
+            epsilon=t.number("epsilon", _LL.epsilon, low=0.0, strict_low=True),
+            singular_sin=t.number("singular_sin", _LL.singular_sin, low=0.0, high=1.0, strict_low=True),
+            singular_damping=t.number("singular_damping", _LL.singular_damping, low=0.0, strict_low=True),
         ),
     )
     fl = _with_finish(
         gains.table("fl"),
         lambda t: FlGains(
-            k=_pair(t.vector("k", 2, FlGains().k, low=0.0)),
-            k_theta=t.number("k_theta", FlGains().k_theta, low=0.0),
-            k_ll=_pair(t.vector("k_ll", 2, FlGains().k_ll, low=0.0)),
+            k=_pair(t.vector("k", 2, _FL.k, low=0.0)),
+            k_theta=t.number("k_theta", _FL.k_theta, low=0.0),
+            k_ll=_pair(t.vector("k_ll", 2, _FL.k_ll, low=0.0)),
         ),
     )
     gains.finish()

@@ -6,19 +6,16 @@ The distributed runtime calls exactly the same functions; only the transport dif
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from agents.agent import AgentOutput, AgentState, agent_step
+from agents.agent import AgentState, agent_step
 from analysis.metrics import MODE_CODE, MetricParams, Trajectory, summarize
 from deploy.scenario import Scenario
-from protocol.messages import Broadcast, Command, Event
+from protocol.messages import Broadcast, Event
 from world.model import WorldState, integrate, observe
-
-TickHook = Callable[[int, WorldState, dict[str, AgentOutput]], None]
 
 
 @dataclass
@@ -58,7 +55,7 @@ def build_summary(
     return doc
 
 
-def simulate(scenario: Scenario, on_tick: TickHook | None = None) -> SimResult:
+def simulate(scenario: Scenario) -> SimResult:
     """Run the scenario to the end in this process and return its ground truth."""
     started = time.perf_counter()
     world = scenario.world_params()
@@ -74,26 +71,24 @@ def simulate(scenario: Scenario, on_tick: TickHook | None = None) -> SimResult:
     events: list[Event] = []
     state = initial_state(scenario)
     broadcasts: dict[str, Broadcast] = {}
-    for k in range(ticks):
+    for _ in range(ticks):
         observations = observe(world, state, broadcasts, rng)
         issued: dict[str, tuple[float, float]] = {}
-        outputs: dict[str, AgentOutput] = {}
+        row_commands = []
         row_modes = []
         for i, cfg in enumerate(configs):
             out = agent_step(cfg, states[i], observations[cfg.id])
             states[i] = out.state
-            cmd: Command = out.command
-            issued[cfg.id] = (cmd.v, cmd.omega)
-            broadcasts[cfg.id] = out.broadcast
+            cmd = out.command
+            issued[cfg.id] = row_command = (cmd.v, cmd.omega)
+            row_commands.append(row_command)
             row_modes.append(MODE_CODE[cmd.mode])
-            outputs[cfg.id] = out
+            broadcasts[cfg.id] = out.broadcast
             if out.events:
                 events.extend(out.events)
         pose_rows.append(state.poses)
-        command_rows.append([issued[rid] for rid in ids])
+        command_rows.append(row_commands)
         mode_rows.append(row_modes)
-        if on_tick is not None:
-            on_tick(k, state, outputs)
         state = integrate(world, state, issued)
     leader = ids.index(scenario.leader.id)
     traj = Trajectory(

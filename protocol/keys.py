@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from protocol.errors import ScenarioError
+
 NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 
 
@@ -16,8 +18,6 @@ class FleetKeys:
 
     def __post_init__(self) -> None:
         if not NAME.match(self.fleet):
-            from protocol.errors import ScenarioError
-
             raise ScenarioError(
                 "--fleet", "fleet", f"must be 1-32 characters of A-Z, a-z, 0-9, _ or -, got {self.fleet!r}"
             )

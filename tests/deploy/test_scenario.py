@@ -142,3 +142,13 @@ def test_cli_prints_one_line_and_exits_2(tmp_path: Path) -> None:
     assert len(lines) == 1, proc.stderr
     assert str(path) in lines[0] and "body.D" in lines[0] and "must be > 0" in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+def test_omitted_sections_take_the_dataclass_defaults(tmp_path: Path) -> None:
+    from agents.laws import FlGains, LLGains, OrientationGains, VssGains
+    from agents.supervisor import SupervisorParams
+
+    text = COLUMN.split("[gains.vss]")[0] + "[[robots]]" + COLUMN.split("[[robots]]", 1)[1]
+    sc = load_scenario(write_case(tmp_path, text))
+    assert (sc.vss, sc.orientation, sc.ll, sc.fl) == (VssGains(), OrientationGains(), LLGains(), FlGains())
+    assert sc.supervisor == SupervisorParams(D=3.0, d=1.0, delta=0.3)

@@ -28,6 +28,8 @@ from protocol.messages import Broadcast, Command, Event, Observation
 from protocol.unicycle import arc_step, wrap_angle
 
 CONTROLLERS = ("vss", "fl")
+DEFAULT_MAX_AGE = 0.5
+"""Seconds after which a neighbour's last broadcast is no longer used (it is predicted forward until then)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,7 +50,7 @@ class AgentConfig:
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     v_max: float = math.inf
     omega_max: float = math.inf
-    max_age: float = math.inf
+    max_age: float = DEFAULT_MAX_AGE
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,6 +60,8 @@ class AgentState:
     supervisor: SupervisorState = field(default_factory=SupervisorState)
     theta_integral: float = 0.0
     suppressed: int = 0
+    heard: tuple[Broadcast, ...] = ()
+    """The newest broadcast heard from each neighbour, kept across ticks so a lost message is bridged."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,13 +72,21 @@ class AgentOutput:
     events: tuple[Event, ...]
 
 
-def peers_now(obs: Observation, max_age: float) -> list[Peer]:
-    """Neighbour broadcasts no older than max_age, each moved forward to obs.t along its own arc."""
-    peers = []
+def remember(heard: tuple[Broadcast, ...], obs: Observation, max_age: float) -> tuple[Broadcast, ...]:
+    """The newest broadcast per neighbour after this observation, dropping those older than max_age."""
+    newest = {b.id: b for b in heard}
     for b in obs.neighbours:
-        age = obs.t - b.t
-        if age > max_age or b.id == obs.id:
-            continue
+        known = newest.get(b.id)
+        if b.id != obs.id and (known is None or b.tick > known.tick):
+            newest[b.id] = b
+    return tuple(b for b in newest.values() if obs.t - b.t <= max_age)
+
+
+def peers_now(heard: tuple[Broadcast, ...], t: float) -> list[Peer]:
+    """Each remembered neighbour moved forward to time t along its own arc."""
+    peers = []
+    for b in heard:
+        age = t - b.t
         x, y, th = arc_step(b.x, b.y, b.theta, b.v, b.omega, age) if age > 0.0 else (b.x, b.y, b.theta)
         peers.append(Peer(b.id, x, y, th, b.v, b.omega, b.priority))
     return peers
@@ -120,7 +132,8 @@ def _limit(value: float, bound: float) -> float:
 def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOutput:
     """One control tick of one robot, using only its observation."""
     pose = obs.pose
-    peers = peers_now(obs, cfg.max_age)
+    heard = remember(state.heard, obs, cfg.max_age)
+    peers = peers_now(heard, obs.t)
     events: list[Event] = []
     reference = None
     for p in peers:
@@ -155,7 +168,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
     v, omega = _limit(v, cfg.v_max), _limit(omega, cfg.omega_max)
     if mode != state.mode:
         events.append(Event("mode", obs.t, cfg.id, f"{state.mode} -> {mode}: {reason}"))
-    new_state = AgentState(mode, leaders, sup_state, theta_integral, suppressed)
+    new_state = AgentState(mode, leaders, sup_state, theta_integral, suppressed, heard)
     command = Command(cfg.id, obs.tick, v, omega, mode)
     broadcast = Broadcast(cfg.id, obs.tick, obs.t, pose[0], pose[1], pose[2], v, omega, cfg.priority, mode, leaders)
     return AgentOutput(new_state, command, broadcast, tuple(events))

@@ -7,13 +7,14 @@ robot reported for that tick, and which robot was the reference.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from protocol.messages import MODES
+from protocol.messages import MODES, Truth
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -36,6 +37,29 @@ class Trajectory:
     @property
     def times(self) -> FloatArray:
         return self.ticks.astype(np.float64) * self.dt
+
+    @classmethod
+    def from_truth(
+        cls, truths: Sequence[Truth], dt: float, offsets: dict[str, tuple[float, float]], reference: str
+    ) -> Trajectory:
+        """The trajectory of a run from its ground-truth messages, in tick order (the simulator's and the logs')."""
+        if not truths:
+            raise ValueError("a run needs at least one ground-truth message")
+        ids = truths[0].ids
+        n = len(ids)
+        poses = np.array([g.poses for g in truths], dtype=np.float64).reshape(len(truths), n, 3)
+        modes = np.array([[MODE_CODE[m] for m in g.modes] for g in truths], dtype=np.int64).reshape(len(truths), n)
+        last = truths[-1]
+        return cls(
+            ids=ids,
+            dt=dt,
+            ticks=np.array([g.tick for g in truths], dtype=np.int64),
+            poses=poses,
+            modes=modes,
+            reference=np.full(len(truths), ids.index(reference), dtype=np.int64),
+            offsets=offsets,
+            failed=frozenset(rid for rid, live in zip(ids, last.live, strict=True) if not live),
+        )
 
 
 @dataclass(frozen=True, slots=True)

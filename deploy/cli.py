@@ -62,20 +62,114 @@ def format_summary(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    from deploy.scenario import bundled, load_scenario
-    from deploy.simulate import simulate
-
-    window = _window(args.window)
-    path = args.scenario if args.scenario is not None else bundled("column")
-    scenario = load_scenario(path, args.set or (), args.controller)
-    result = simulate(scenario)
-    doc = result.summary(window)
-    if args.json:
+def _print_summary(doc: dict[str, Any], as_json: bool) -> None:
+    if as_json:
         print(json.dumps(_jsonable(doc)))
     else:
         print(format_summary(doc))
+
+
+def _scenario_path(args: argparse.Namespace) -> str:
+    from deploy.scenario import bundled
+
+    return str(args.scenario if args.scenario is not None else bundled("column"))
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from deploy.scenario import load_scenario
+    from deploy.simulate import simulate
+
+    window = _window(args.window)
+    path = _scenario_path(args)
+    scenario = load_scenario(path, args.set or (), args.controller)
+    if args.out is None:
+        result = simulate(scenario)
+    else:
+        result = _simulate_to_log(scenario, path, args)
+    _print_summary(result.summary(window), args.json)
     return 0
+
+
+def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
+    import time
+    from pathlib import Path
+
+    from analysis.log import RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
+    from deploy.simulate import simulate
+    from protocol.keys import FleetKeys
+
+    writer = LogWriter(Path(args.out))
+    writer.attach(SCENARIO_ATTACHMENT, Path(path).read_bytes())
+    writer.metadata(RUN_METADATA, run_metadata(path, list(args.set or ()), args.controller, fleet="default", clock="simulate"))
+
+    def sink(key: str, data: bytes, t: float) -> None:
+        writer.write(key, data, time.time_ns(), round(t * 1e9))
+
+    try:
+        return simulate(scenario, sink, FleetKeys())
+    finally:
+        writer.finish()
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from deploy.launch import Launch, default_log_path, run_launch
+    from deploy.scenario import load_scenario
+
+    window = _window(args.window)
+    path = _scenario_path(args)
+    scenario = load_scenario(path, args.set or (), args.controller)
+    out = Path(args.out) if args.out else default_log_path()
+    launch = Launch(
+        scenario,
+        path,
+        list(args.set or ()),
+        args.controller,
+        args.clock,
+        out,
+        listen=args.listen,
+        fleet=args.fleet,
+        progress=sys.stderr.isatty() and not args.quiet,
+    )
+    code, doc = run_launch(launch, window)
+    if doc is not None:
+        _print_summary(doc, args.json)
+    failures = launch.failed_children()
+    if failures:
+        print(f"formation: error: process failed: {', '.join(failures)}", file=sys.stderr)
+    if launch.interrupted:
+        print(f"formation: interrupted by {launch.interrupted}; log: {out}", file=sys.stderr)
+    elif not args.json:
+        print(f"log: {out}")
+    return code
+
+
+def _cmd_agent(args: argparse.Namespace) -> int:
+    from agents.node import run_agent
+    from deploy.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario, args.set or (), args.controller)
+    scenario.robot(args.id)
+    return run_agent(scenario, args.id, args)
+
+
+def _cmd_world(args: argparse.Namespace) -> int:
+    from deploy.scenario import load_scenario
+    from world.node import run_world
+
+    scenario = load_scenario(args.scenario, args.set or (), args.controller)
+    return run_world(scenario, args)
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from deploy.record import run_recorder
+
+    if args.scenario is not None:
+        from deploy.scenario import load_scenario
+
+        load_scenario(args.scenario, args.set or (), args.controller)
+    return run_recorder(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,7 +181,49 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print the summary as one JSON document")
     sim.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
     sim.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
+    sim.add_argument("--out", metavar="FILE.mcap", help="also write the run's messages to an MCAP log")
     sim.set_defaults(handler=_cmd_simulate)
+
+    from protocol.transport import add_zenoh_flags
+
+    run = sub.add_parser("run", help="launch recorder, world and one process per robot; print the summary")
+    run.add_argument("scenario", nargs="?", help="scenario TOML file (default: the bundled column scenario)")
+    run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="world clock (lockstep)")
+    run.add_argument("--listen", metavar="ENDPOINT", help="the world's endpoint (default: a free loopback port)")
+    run.add_argument("--out", metavar="FILE.mcap", help="log file (default: runs/<timestamp>.mcap)")
+    run.add_argument("--json", action="store_true", help="print the summary as one JSON document")
+    run.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
+    run.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
+    run.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
+    run.add_argument("--quiet", action="store_true", help="no live progress line")
+    run.set_defaults(handler=_cmd_run)
+
+    for name, handler, text in (
+        ("agent", _cmd_agent, "run one robot: observations in, command and broadcast out"),
+        ("world", _cmd_world, "run the world: physics, channel model, ground truth"),
+        ("record", _cmd_record, "record every sample of the fleet to MCAP"),
+    ):
+        p = sub.add_parser(name, help=text)
+        if name == "agent":
+            p.add_argument("--id", required=True, help="the robot's id in the scenario")
+        if name == "record":
+            p.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
+            p.add_argument("--scenario", help="scenario file to attach to the log")
+            p.add_argument("--clock", default="", help="the world's clock, noted in the log's metadata")
+        else:
+            p.add_argument("--scenario", required=True, help="scenario TOML file")
+            p.add_argument(
+                "--await", dest="await_service", action="append", metavar="SERVICE",
+                help="wait for this service (recorder) to be up before starting",
+            )
+            p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the others")
+        if name == "world":
+            p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="lockstep")
+        p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
+        p.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
+        add_zenoh_flags(p)
+        p.set_defaults(handler=handler)
     return parser
 
 

@@ -16,9 +16,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from agents.agent import CONTROLLERS, AgentConfig
+from agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
 from agents.laws import FlGains, LLGains, OrientationGains, VssGains
 from agents.supervisor import SupervisorParams
+from analysis.metrics import MetricParams
 from protocol.errors import ScenarioError
 from world.model import ChannelParams, Perturbation, WorldParams
 
@@ -26,7 +27,7 @@ ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 SCENARIO_DIR = "scenarios"
 # Defaults come from the dataclasses themselves, so each default lives in one place.
 _SUPERVISOR, _VSS, _ORIENTATION, _LL, _FL = SupervisorParams(), VssGains(), OrientationGains(), LLGains(), FlGains()
-_PERTURBATION = Perturbation(robot="")
+_PERTURBATION, _CHANNEL = Perturbation(robot=""), ChannelParams()
 
 
 def bundled(name: str) -> Path:
@@ -112,8 +113,13 @@ class Scenario:
             max_age=self.max_age,
         )
 
+    @property
+    def metric_params(self) -> MetricParams:
+        return MetricParams(self.supervisor.D, self.supervisor.d, self.run.tolerance)
+
     def world_params(self) -> WorldParams:
-        return WorldParams(self.ids, self.run.dt, self.channel)
+        limits = self.metric_params
+        return WorldParams(self.ids, self.run.dt, self.channel, limits.contact_distance, limits.unsafe_distance)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -162,6 +168,13 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = (), controller: s
         raise ScenarioError(source, "<file>", "no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(source, "<file>", f"cannot read: {exc}") from None
+    return scenario_from_text(text, source, Path(path).stem, overrides, controller)
+
+
+def scenario_from_text(
+    text: str, source: str, name: str, overrides: Sequence[str] = (), controller: str | None = None
+) -> Scenario:
+    """Parse, override and validate scenario TOML text (a file's, or the copy attached to a log)."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -174,7 +187,7 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = (), controller: s
         for robot in doc.get("robots", []):
             if isinstance(robot, dict) and robot.get("role") == "follower":
                 robot["controller"] = controller
-    return scenario_from_document(doc, source, Path(path).stem)
+    return scenario_from_document(doc, source, name)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -391,7 +404,9 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
 
     chan = top.table("channel")
     comm_range = chan.number("range", math.inf, low=0.0, strict_low=True, finite=False)
-    max_age = chan.number("max_age", math.inf, low=0.0, strict_low=True, finite=False)
+    max_age = chan.number("max_age", DEFAULT_MAX_AGE, low=0.0, strict_low=True, finite=False)
+    delay = chan.number("delay", _CHANNEL.delay, low=0.0)
+    loss = chan.number("loss", _CHANNEL.loss, low=0.0, high=1.0)
     noise = chan.table("noise")
     own_sigma = _triple(noise.vector("own", 3, (0.0, 0.0, 0.0), low=0.0))
     neighbour_sigma = _triple(noise.vector("neighbour", 3, (0.0, 0.0, 0.0), low=0.0))
@@ -417,7 +432,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
     chan.finish()
     top.finish()
 
-    channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations))
+    channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations), delay, loss)
     return Scenario(
         name=name,
         source=source,

@@ -6,16 +6,19 @@ The distributed runtime calls exactly the same functions; only the transport dif
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from agents.agent import AgentState, agent_step
-from analysis.metrics import MODE_CODE, MetricParams, Trajectory, summarize
+from analysis.metrics import Trajectory, summarize
 from deploy.scenario import Scenario
-from protocol.messages import Broadcast, Event
-from world.model import WorldState, integrate, observe
+from protocol.keys import FleetKeys
+from protocol.messages import Broadcast, Event, Truth
+from protocol.wire import encode_broadcast, encode_command, encode_event, encode_observation, encode_truth
+from world.model import Pending, Proximity, WorldState, integrate, observe, proximity_events, transmit
 
 
 @dataclass
@@ -42,7 +45,7 @@ def controller_label(scenario: Scenario) -> str:
 def build_summary(
     scenario: Scenario, traj: Trajectory, wall_time: float, window: tuple[float, float] | None = None
 ) -> dict[str, Any]:
-    params = MetricParams(scenario.supervisor.D, scenario.supervisor.d, scenario.run.tolerance)
+    params = scenario.metric_params
     doc: dict[str, Any] = {
         "scenario": scenario.name,
         "duration": scenario.run.duration,
@@ -55,55 +58,70 @@ def build_summary(
     return doc
 
 
-def simulate(scenario: Scenario) -> SimResult:
-    """Run the scenario to the end in this process and return its ground truth."""
+Sink = Callable[[str, bytes, float], None]
+"""Receives every message the run would put on the wire: (key, msgpack payload, simulated time)."""
+
+
+def simulate(scenario: Scenario, sink: Sink | None = None, keys: FleetKeys | None = None) -> SimResult:
+    """Run the scenario to the end in this process and return its ground truth.
+
+    With a sink, every observation, broadcast, command, event and ground-truth message is also encoded
+    exactly as the distributed runtime publishes it.
+    """
     started = time.perf_counter()
     world = scenario.world_params()
+    keys = keys or FleetKeys()
     ids = scenario.ids
     configs = [scenario.agent_config(rid) for rid in ids]
     states = [AgentState() for _ in ids]
     rng = np.random.default_rng(scenario.run.seed)
+    dt = scenario.run.dt
     ticks = scenario.run.ticks
-    n = len(ids)
-    pose_rows: list[tuple[tuple[float, float, float], ...]] = []
-    command_rows: list[list[tuple[float, float]]] = []
-    mode_rows: list[list[int]] = []
+    live = (True,) * len(ids)
+    truths: list[Truth] = []
+    command_rows: list[tuple[tuple[float, float], ...]] = []
     events: list[Event] = []
     state = initial_state(scenario)
-    broadcasts: dict[str, Broadcast] = {}
+    pending: Pending = {}
+    close: Proximity = frozenset()
     for _ in range(ticks):
-        observations = observe(world, state, broadcasts, rng)
+        t = state.time(dt)
+        observations, pending = observe(world, state, pending, rng)
         issued: dict[str, tuple[float, float]] = {}
-        row_commands = []
-        row_modes = []
+        broadcasts: dict[str, Broadcast] = {}
+        modes = []
+        tick_events: list[Event] = []
         for i, cfg in enumerate(configs):
-            out = agent_step(cfg, states[i], observations[cfg.id])
+            obs = observations[cfg.id]
+            out = agent_step(cfg, states[i], obs)
             states[i] = out.state
             cmd = out.command
-            issued[cfg.id] = row_command = (cmd.v, cmd.omega)
-            row_commands.append(row_command)
-            row_modes.append(MODE_CODE[cmd.mode])
+            issued[cfg.id] = (cmd.v, cmd.omega)
+            modes.append(cmd.mode)
             broadcasts[cfg.id] = out.broadcast
-            if out.events:
-                events.extend(out.events)
-        pose_rows.append(state.poses)
-        command_rows.append(row_commands)
-        mode_rows.append(row_modes)
+            tick_events.extend(out.events)
+            if sink is not None:
+                sink(keys.obs(cfg.id), encode_observation(obs), t)
+                sink(keys.pose(cfg.id), encode_broadcast(out.broadcast), t)
+                sink(keys.cmd(cfg.id), encode_command(cmd), t)
+        commands = tuple(issued[rid] for rid in ids)
+        truth = Truth(state.tick, t, ids, state.poses, commands, tuple(modes), live)
+        proximity, close = proximity_events(world, state.poses, t, close)
+        tick_events.extend(proximity)
+        if sink is not None:
+            sink(keys.truth, encode_truth(truth), t)
+            for e in tick_events:
+                sink(keys.event(e.kind, e.robot), encode_event(e), t)
+        events.extend(tick_events)
+        truths.append(truth)
+        command_rows.append(commands)
+        pending = transmit(world, pending, state.tick, broadcasts, rng)
         state = integrate(world, state, issued)
-    leader = ids.index(scenario.leader.id)
-    traj = Trajectory(
-        ids=ids,
-        dt=scenario.run.dt,
-        ticks=np.arange(ticks, dtype=np.int64),
-        poses=np.array(pose_rows, dtype=np.float64).reshape(ticks, n, 3),
-        modes=np.array(mode_rows, dtype=np.int64).reshape(ticks, n),
-        reference=np.full(ticks, leader, dtype=np.int64),
-        offsets={r.id: r.offset for r in scenario.followers},
-    )
+    traj = Trajectory.from_truth(truths, dt, {r.id: r.offset for r in scenario.followers}, scenario.leader.id)
     return SimResult(
         scenario,
         traj,
-        np.array(command_rows, dtype=np.float64).reshape(ticks, n, 2),
+        np.array(command_rows, dtype=np.float64).reshape(ticks, len(ids), 2),
         events,
         time.perf_counter() - started,
     )

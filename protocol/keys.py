@@ -46,8 +46,35 @@ class FleetKeys:
     def truth(self) -> str:
         return f"{self.prefix}/world/truth"
 
-    def event(self, kind: str) -> str:
-        return f"{self.prefix}/event/{kind}"
+    def event(self, kind: str, robot: str = "") -> str:
+        """Events: mode switches, unsafe and contact events, faults; per robot when there is one."""
+        return f"{self.prefix}/event/{kind}/{robot}" if robot else f"{self.prefix}/event/{kind}"
+
+    @property
+    def events(self) -> str:
+        return f"{self.prefix}/event/**"
+
+    @property
+    def roster(self) -> str:
+        """The processes taking part (pid, host, role), published by the world when the run starts."""
+        return f"{self.prefix}/world/roster"
+
+    @property
+    def stats(self) -> str:
+        """The world's account of the link at the end of a run: latency, missed ticks, invalid samples."""
+        return f"{self.prefix}/world/stats"
+
+    def end(self, rid: str) -> str:
+        """World -> robot: the run is over."""
+        return f"{self.prefix}/world/{rid}/end"
+
+    def service(self, name: str) -> str:
+        """Liveliness of a non-robot process (world, recorder)."""
+        return f"{self.prefix}/service/{name}"
+
+    def info(self, name: str) -> str:
+        """Queryable answering with a process's pid, host and role."""
+        return f"{self.prefix}/info/{name}"
 
     def alive(self, rid: str) -> str:
         return f"{self.prefix}/alive/{rid}"

@@ -65,3 +65,17 @@ class Event:
     t: float
     robot: str
     detail: str
+
+
+@dataclass(frozen=True, slots=True)
+class Truth:
+    """Ground truth for one tick, published by the world: every robot's true pose at the start of the tick
+    and the command it moved under during the tick. Only the recorder consumes it."""
+
+    tick: int
+    t: float
+    ids: tuple[str, ...]
+    poses: tuple[tuple[float, float, float], ...]
+    commands: tuple[tuple[float, float], ...]
+    modes: tuple[str, ...]
+    live: tuple[bool, ...]

@@ -13,7 +13,7 @@ from typing import Any
 import msgpack
 
 from protocol.errors import DecodeError
-from protocol.messages import MODES, Broadcast, Command, Event, Observation
+from protocol.messages import MODES, Broadcast, Command, Event, Observation, Truth
 
 VERSION = 1
 MAX_PAYLOAD = 1 << 20
@@ -78,6 +78,38 @@ def encode_event(e: Event) -> bytes:
     return _pack({"version": VERSION, "type": "event", "kind": e.kind, "t": e.t, "robot": e.robot, "detail": e.detail})
 
 
+def encode_truth(g: Truth) -> bytes:
+    return _pack(
+        {
+            "version": VERSION,
+            "type": "truth",
+            "tick": g.tick,
+            "t": g.t,
+            "ids": list(g.ids),
+            "x": [p[0] for p in g.poses],
+            "y": [p[1] for p in g.poses],
+            "theta": [p[2] for p in g.poses],
+            "v": [c[0] for c in g.commands],
+            "omega": [c[1] for c in g.commands],
+            "mode": list(g.modes),
+            "live": list(g.live),
+        }
+    )
+
+
+def encode_stamp(sim_time: float) -> bytes:
+    """The Zenoh attachment of every sample we publish: simulated time in integer nanoseconds."""
+    return round(sim_time * 1e9).to_bytes(8, "little", signed=True)
+
+
+def decode_stamp(attachment: bytes | None) -> int | None:
+    """Simulated time (ns) from an attachment, or None if it is not one of ours."""
+    if attachment is None or len(attachment) != 8:
+        return None
+    value = int.from_bytes(attachment, "little", signed=True)
+    return value if value >= 0 else None
+
+
 def _pack(doc: dict[str, Any]) -> bytes:
     data: bytes = msgpack.packb(doc, use_bin_type=True)
     return data
@@ -115,6 +147,38 @@ def decode_event(data: bytes) -> Event:
     return Event(
         _text(doc, "kind"), _number(doc, "t"), _text(doc, "robot", allow_empty=True), _text(doc, "detail", True)
     )
+
+
+def decode_truth(data: bytes) -> Truth:
+    doc = _envelope(data, "truth")
+    ids = doc.get("ids")
+    if not isinstance(ids, list) or not ids:
+        raise DecodeError("ids: must be a non-empty array")
+    n = len(ids)
+    names = tuple(_text({"id": rid}, "id", where=f"ids[{i}].") for i, rid in enumerate(ids))
+    columns = {key: _column(doc, key, n) for key in ("x", "y", "theta", "v", "omega")}
+    modes = doc.get("mode")
+    if not isinstance(modes, list) or len(modes) != n:
+        raise DecodeError(f"mode: must be an array of {n} modes")
+    live = doc.get("live")
+    if not isinstance(live, list) or len(live) != n or not all(isinstance(flag, bool) for flag in live):
+        raise DecodeError(f"live: must be an array of {n} booleans")
+    return Truth(
+        _tick(doc, "tick"),
+        _number(doc, "t"),
+        names,
+        tuple(zip(columns["x"], columns["y"], columns["theta"], strict=True)),
+        tuple(zip(columns["v"], columns["omega"], strict=True)),
+        tuple(_mode({"mode": m}, f"mode[{i}].") for i, m in enumerate(modes)),
+        tuple(live),
+    )
+
+
+def _column(doc: dict[str, Any], key: str, n: int) -> list[float]:
+    values = doc.get(key)
+    if not isinstance(values, list) or len(values) != n:
+        raise DecodeError(f"{key}: must be an array of {n} numbers")
+    return [_number({key: v}, key, f"{key}[{i}].") for i, v in enumerate(values)]
 
 
 def _envelope(data: bytes, kind: str) -> dict[str, Any]:

@@ -1,9 +1,11 @@
 """The pure world step: world state + commands -> new state, and state + broadcasts -> observations.
 
 Only the world holds ground truth. Robots receive an `Observation`: their own pose through the
-sensing-noise model, and their neighbours' broadcasts through the channel model (communication
-range, the deterministic perturbation of (40), Gaussian noise). All randomness comes from the
-generator passed in, drawn in a fixed order so that a seed fixes the run.
+sensing-noise model, and their neighbours' broadcasts through the channel model. A broadcast made at
+tick k is `transmit`ted once (dropped per link with probability `loss`) and delivered by `observe` at
+tick k + 1 + delay/dt, where the communication range, the deterministic perturbation of (40) and
+Gaussian noise apply. All randomness comes from the generator passed in, drawn in a fixed order so
+that a seed fixes the run.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.messages import Broadcast, Observation
+from protocol.messages import Broadcast, Event, Observation
 from protocol.unicycle import arc_step, wrap_angle
 
 Pose = tuple[float, float, float]
@@ -43,6 +45,12 @@ class ChannelParams:
     own_sigma: Triple = (0.0, 0.0, 0.0)
     neighbour_sigma: Triple = (0.0, 0.0, 0.0)
     perturbations: tuple[Perturbation, ...] = ()
+    delay: float = 0.0
+    loss: float = 0.0
+
+    def lag_ticks(self, dt: float) -> int:
+        """Ticks between a broadcast and its delivery: one for the exchange itself plus the delay."""
+        return 1 + round(self.delay / dt)
 
     @property
     def noisy_own(self) -> bool:
@@ -58,6 +66,8 @@ class WorldParams:
     ids: tuple[str, ...]
     dt: float
     channel: ChannelParams = field(default_factory=ChannelParams)
+    contact_distance: float = 0.0
+    unsafe_distance: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,46 +90,102 @@ def integrate(params: WorldParams, state: WorldState, commands: Mapping[str, tup
     return WorldState(state.tick + 1, tuple(poses))
 
 
+Pending = Mapping[int, tuple[tuple[Broadcast, ...], ...]]
+"""Broadcasts in flight: delivery tick -> per receiver (in params.ids order), what arrives then."""
+
+
+def transmit(
+    params: WorldParams,
+    pending: Pending,
+    tick: int,
+    broadcasts: Mapping[str, Broadcast],
+    rng: np.random.Generator,
+) -> dict[int, tuple[tuple[Broadcast, ...], ...]]:
+    """Put the broadcasts made at `tick` in flight to every other robot, each link losing it with p = loss."""
+    loss = params.channel.loss
+    due = tick + params.channel.lag_ticks(params.dt)
+    outgoing = [broadcasts[rid] for rid in params.ids if rid in broadcasts]
+    earlier = pending.get(due)
+    rows = []
+    for i, rid in enumerate(params.ids):
+        row = [b for b in outgoing if b.id != rid and not (loss > 0.0 and rng.random() < loss)]
+        rows.append((*earlier[i], *row) if earlier is not None else tuple(row))
+    out = dict(pending)
+    out[due] = tuple(rows)
+    return out
+
+
 def _noisy(pose: Pose, sigma: Triple, rng: np.random.Generator) -> Pose:
     n = rng.normal(0.0, 1.0, 3)
     return pose[0] + sigma[0] * float(n[0]), pose[1] + sigma[1] * float(n[1]), pose[2] + sigma[2] * float(n[2])
 
 
 def observe(
-    params: WorldParams, state: WorldState, broadcasts: Mapping[str, Broadcast], rng: np.random.Generator
-) -> dict[str, Observation]:
-    """Each robot's observation for this tick: its sensed pose and the broadcasts in range."""
+    params: WorldParams, state: WorldState, pending: Pending, rng: np.random.Generator
+) -> tuple[dict[str, Observation], dict[int, tuple[tuple[Broadcast, ...], ...]]]:
+    """Each robot's observation for this tick (its sensed pose, the broadcasts arriving in range) and what
+    stays in flight."""
     channel = params.channel
     t = state.time(params.dt)
-    heard: dict[str, Broadcast] = dict(broadcasts)
-    for p in channel.perturbations:
-        b = heard.get(p.robot)
-        if b is not None:
-            ox, oy, oth = p.offset(b.t)
-            heard[p.robot] = _replace_pose(b, (b.x + ox, b.y + oy, b.theta + oth))
+    ids = params.ids
+    arriving: list[list[Broadcast]] = [[] for _ in ids]
+    remaining = {}
+    for due, rows in pending.items():
+        if due > state.tick:
+            remaining[due] = rows
+            continue
+        for i, row in enumerate(rows):
+            arriving[i].extend(row)
+    perturbed = {p.robot: p for p in channel.perturbations}
     limited = math.isfinite(channel.range)
+    index = {rid: j for j, rid in enumerate(ids)} if limited else {}
     noisy_own, noisy_neighbour = channel.noisy_own, channel.noisy_neighbour
     observations = {}
-    for i, rid in enumerate(params.ids):
+    for i, rid in enumerate(ids):
         own = state.poses[i]
         if noisy_own:
             own = _noisy(own, channel.own_sigma, rng)
         neighbours = []
-        for j, other in enumerate(params.ids):
-            b = heard.get(other)
-            if j == i or b is None:
-                continue
+        for b in arriving[i]:
             if limited:
                 xi, yi, _ = state.poses[i]
-                xj, yj, _ = state.poses[j]
+                xj, yj, _ = state.poses[index[b.id]]
                 if math.hypot(xi - xj, yi - yj) > channel.range:
                     continue
+            p = perturbed.get(b.id)
+            if p is not None:
+                ox, oy, oth = p.offset(b.t)
+                b = _replace_pose(b, (b.x + ox, b.y + oy, b.theta + oth))
             if noisy_neighbour:
                 b = _replace_pose(b, _noisy(b.pose, channel.neighbour_sigma, rng))
             neighbours.append(b)
         observations[rid] = Observation(rid, state.tick, t, own[0], own[1], own[2], tuple(neighbours))
-    return observations
+    return observations, remaining
 
 
 def _replace_pose(b: Broadcast, pose: Pose) -> Broadcast:
     return Broadcast(b.id, b.tick, b.t, pose[0], pose[1], pose[2], b.v, b.omega, b.priority, b.mode, b.leaders)
+
+
+Proximity = frozenset[tuple[str, str, str]]
+"""The (level, robot, robot) pairs currently closer than a limit: level is "contact" or "unsafe"."""
+
+
+def proximity_events(
+    params: WorldParams, poses: tuple[Pose, ...], t: float, before: Proximity
+) -> tuple[list[Event], Proximity]:
+    """Events for pairs that came closer than 2D (contact) or 2(D + d) (unsafe) at this tick."""
+    ids = params.ids
+    now = set()
+    events = []
+    for i in range(len(ids)):
+        xi, yi, _ = poses[i]
+        for j in range(i + 1, len(ids)):
+            dist = math.hypot(poses[j][0] - xi, poses[j][1] - yi)
+            for level, limit in (("contact", params.contact_distance), ("unsafe", params.unsafe_distance)):
+                if dist < limit:
+                    key = (level, ids[i], ids[j])
+                    now.add(key)
+                    if key not in before:
+                        events.append(Event(level, t, ids[i], f"{ids[i]}-{ids[j]} at {dist:.3f} m"))
+    return events, frozenset(now)

@@ -12,26 +12,32 @@ from hypothesis import strategies as st
 
 from protocol.errors import DecodeError
 from protocol.keys import FleetKeys
-from protocol.messages import Broadcast, Command, Event, Observation
+from protocol.messages import Broadcast, Command, Event, Observation, Truth
 from protocol.wire import (
     decode_broadcast,
     decode_command,
     decode_event,
     decode_observation,
+    decode_truth,
     encode_broadcast,
     encode_command,
     encode_event,
     encode_observation,
+    encode_truth,
 )
 
+TRUTH = Truth(
+    5, 0.05, ("R", "F1"), ((1.0, 2.0, 0.1), (3.0, 4.0, -0.2)), ((2.5, 0.0), (1.0, -0.5)), ("lead", "vr"), (True, False)
+)
 B = Broadcast("F1", 12, 0.12, 70.5, -10.0, 0.25, 2.5, -0.1, 1, "ll_follower", ("F1", "VRR"))
 CODECS = [
     (B, encode_broadcast, decode_broadcast),
     (Command("F2", 7, 1.5, -0.3, "vr"), encode_command, decode_command),
     (Observation("F2", 13, 0.13, 50.0, -15.0, 3.0, (B, B)), encode_observation, decode_observation),
     (Event("mode", 1.5, "F2", "vr -> ll_follower: unsafe with follower F1"), encode_event, decode_event),
+    (TRUTH, encode_truth, decode_truth),
 ]
-DECODERS = [decode_broadcast, decode_command, decode_observation, decode_event]
+DECODERS = [decode_broadcast, decode_command, decode_observation, decode_event, decode_truth]
 
 
 @pytest.mark.parametrize(("message", "encode", "decode"), CODECS)
@@ -121,6 +127,8 @@ values = st.recursive(
                 "kind",
                 "robot",
                 "detail",
+                "ids",
+                "live",
             ]
         ),
         values,
@@ -128,7 +136,13 @@ values = st.recursive(
     )
 )
 def test_wrong_types_never_escape(doc: dict[str, object]) -> None:
-    kinds = {decode_broadcast: "pose", decode_command: "cmd", decode_observation: "obs", decode_event: "event"}
+    kinds = {
+        decode_broadcast: "pose",
+        decode_command: "cmd",
+        decode_observation: "obs",
+        decode_event: "event",
+        decode_truth: "truth",
+    }
     for decode, kind in kinds.items():
         # With a valid envelope too, so that the field checks themselves are exercised.
         for candidate in (doc, {**doc, "version": 1, "type": kind}):
@@ -138,6 +152,17 @@ def test_wrong_types_never_escape(doc: dict[str, object]) -> None:
                 continue
             for field in ("v", "omega", "x", "y", "t"):
                 assert math.isfinite(getattr(message, field, 0.0))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"x": [1.0]}, {"v": [1.0, math.nan]}, {"mode": ["lead", "flying"]}, {"live": [1, 0]}, {"ids": []}],
+)
+def test_invalid_truth_is_rejected(changes: dict[str, object]) -> None:
+    doc = msgpack.unpackb(encode_truth(TRUTH))
+    doc.update(changes)
+    with pytest.raises(DecodeError):
+        decode_truth(msgpack.packb(doc))
 
 
 def test_keys() -> None:

@@ -1,0 +1,106 @@
+"""The recorder process: every sample under formation/<fleet>/ written unchanged to MCAP.
+
+One channel per key, msgpack encoding; log_time is the wall time of receipt, publish_time the simulated
+time carried in the sample's attachment (the receipt time for samples without one). The scenario text
+is attached and the roster of processes (pid, host) becomes metadata. The file is flushed every
+FLUSH_INTERVAL seconds, so a killed recorder loses at most that much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+from analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
+from protocol.transport import DEFAULT_ENDPOINT, LOOPBACK_ANY_PORT, ProcessInfo, fleet_keys, serve_info, zenoh_config
+from protocol.wire import decode_stamp
+
+END_GRACE = 0.5
+"""Seconds the recorder keeps listening after the world's end event, for samples still in flight."""
+
+
+def run_recorder(args: argparse.Namespace) -> int:
+    keys = fleet_keys(args)
+    stopping = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stopping.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    writer = LogWriter(Path(args.out))
+    if args.scenario:
+        writer.attach(SCENARIO_ATTACHMENT, Path(args.scenario).read_bytes())
+    writer.metadata(
+        RUN_METADATA,
+        run_metadata(args.scenario or "", list(args.set or ()), args.controller, fleet=keys.fleet, clock=args.clock),
+    )
+    inbox: queue.SimpleQueue[tuple[int, str, bytes, bytes | None]] = queue.SimpleQueue()
+
+    def receive(sample: Any) -> None:
+        attachment = sample.attachment
+        inbox.put(
+            (
+                time.time_ns(),
+                str(sample.key_expr),
+                sample.payload.to_bytes(),
+                attachment.to_bytes() if attachment is not None else None,
+            )
+        )
+
+    roster: dict[str, Any] = {}
+    end_key = keys.event("end")
+    try:
+        zcfg = zenoh_config(args, listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])
+        with zenoh.open(zcfg) as session:
+            sub = session.declare_subscriber(keys.everything, receive)
+            info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
+            token = session.liveliness().declare_token(keys.service("recorder"))
+            ending_at = None
+            while not stopping.is_set():
+                if ending_at is not None and time.monotonic() > ending_at:
+                    break
+                try:
+                    log_time, key, payload, attachment = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    writer.maybe_flush()
+                    continue
+                sim = decode_stamp(attachment)
+                writer.write(key, payload, log_time, sim if sim is not None else log_time)
+                writer.maybe_flush()
+                if key == keys.roster:
+                    roster = _roster(payload)
+                elif key == end_key and ending_at is None:
+                    ending_at = time.monotonic() + END_GRACE
+            token.undeclare()
+            info.undeclare()
+            sub.undeclare()
+        while True:  # what arrived before the subscriber went away
+            try:
+                log_time, key, payload, attachment = inbox.get_nowait()
+            except queue.Empty:
+                break
+            sim = decode_stamp(attachment)
+            writer.write(key, payload, log_time, sim if sim is not None else log_time)
+    finally:
+        writer.metadata(PROCESS_METADATA, {name: json.dumps(entry) for name, entry in roster.items()})
+        writer.finish()
+    return 0
+
+
+def _roster(payload: bytes) -> dict[str, Any]:
+    try:
+        doc = msgpack.unpackb(payload, raw=False)
+        processes = doc["processes"]
+        return {str(k): dict(v) for k, v in processes.items()} if isinstance(processes, dict) else {}
+    except Exception:  # not the world's roster: keep what we had
+        return {}

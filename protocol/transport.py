@@ -1,0 +1,175 @@
+"""Zenoh plumbing shared by every process: flags, session config, presence, process info, shutdown.
+
+Sessions are peer mode with multicast scouting off; the world listens on an explicit loopback endpoint
+and the others connect to it (gossip then links peers directly). No router binary is needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import zenoh
+
+from protocol.errors import FormationError, ScenarioError
+from protocol.keys import FleetKeys
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+
+
+class TransportError(FormationError, ConnectionError):
+    """Zenoh could not be configured or the peers never showed up."""
+
+
+def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
+    """The flags zenoh-python's own examples take, plus the fleet name."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="zenoh mode (peer)")
+    group.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to")
+    group.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on")
+    group.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (flags override it)")
+    group.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="zenoh config entry, VALUE in JSON5")
+    group.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
+
+
+def zenoh_config(args: argparse.Namespace, *, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> Any:
+    """A zenoh.Config from the flags; `listen`/`connect` are the defaults used when the flags give none."""
+    try:
+        cfg = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own error type for unreadable or invalid files
+        raise ScenarioError(args.config, "<file>", f"invalid zenoh config: {exc}") from None
+    entries: list[tuple[str, str]] = [
+        ("mode", json.dumps(args.mode)),
+        ("scouting/multicast/enabled", "false"),
+        ("connect/endpoints", json.dumps(list(args.connect or connect))),
+        ("listen/endpoints", json.dumps(list(args.listen or listen))),
+    ]
+    for item in args.cfg or ():
+        key, sep, value = item.partition(":")
+        if not sep or not key:
+            raise ScenarioError("--cfg", item, "must be KEY:VALUE")
+        entries.append((key, value))
+    for key, value in entries:
+        try:
+            cfg.insert_json5(key, value)
+        except Exception as exc:  # an unknown key or a bad value
+            raise ScenarioError("--cfg", key, f"rejected by zenoh: {exc}") from None
+    return cfg
+
+
+def fleet_keys(args: argparse.Namespace) -> FleetKeys:
+    return FleetKeys(args.fleet)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM arrived: the process shuts down cleanly."""
+
+
+def raise_on_signals() -> None:
+    """Turn SIGINT and SIGTERM into `Interrupted`, which also wakes a blocking zenoh recv()."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise Interrupted(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+@dataclass(frozen=True, slots=True)
+class ProcessInfo:
+    """Who a process is: answered on formation/<fleet>/info/<name>, collected into the log's roster."""
+
+    name: str
+    role: str
+    pid: int
+    host: str
+
+    @classmethod
+    def here(cls, name: str, role: str) -> ProcessInfo:
+        return cls(name, role, os.getpid(), socket.gethostname())
+
+    def as_map(self) -> dict[str, Any]:
+        return {"name": self.name, "role": self.role, "pid": self.pid, "host": self.host}
+
+
+def serve_info(session: Any, keys: FleetKeys, info: ProcessInfo) -> Any:
+    """Declare the queryable that tells the world who this process is."""
+    payload = msgpack.packb({"version": 1, "type": "info", **info.as_map()})
+    key = keys.info(info.name)
+
+    def reply(query: Any) -> None:
+        query.reply(key, payload)
+
+    return session.declare_queryable(key, reply)
+
+
+def collect_info(session: Any, keys: FleetKeys, timeout: float = 2.0) -> dict[str, dict[str, Any]]:
+    """Ask every process of the fleet who it is."""
+    found: dict[str, dict[str, Any]] = {}
+    for reply in session.get(f"{keys.prefix}/info/**", timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            doc = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+            found[str(doc["name"])] = {k: doc[k] for k in ("role", "pid", "host")}
+        except Exception:  # a reply from something that is not one of ours; ignore it
+            continue
+    return found
+
+
+def await_tokens(session: Any, wanted: set[str], timeout: float, what: str) -> None:
+    """Block until a liveliness token exists on every key in `wanted`."""
+    if not wanted:
+        return
+    seen: set[str] = set()
+    deadline = time.monotonic() + timeout
+    sub = session.liveliness().declare_subscriber(
+        f"{_common_prefix(wanted)}/**", history=True, handler=zenoh.handlers.FifoChannel(1024)
+    )
+    try:
+        while not wanted <= seen:
+            sample = sub.try_recv()
+            if sample is None:
+                if time.monotonic() > deadline:
+                    missing = ", ".join(sorted(k.rsplit("/", 1)[-1] for k in wanted - seen))
+                    raise TransportError(f"{what}: gave up after {timeout:g} s waiting for {missing}")
+                time.sleep(0.005)
+                continue
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.add(str(sample.key_expr))
+            else:
+                seen.discard(str(sample.key_expr))
+    finally:
+        sub.undeclare()
+
+
+def _common_prefix(keys: set[str]) -> str:
+    parts = [k.split("/") for k in keys]
+    prefix = []
+    for chunks in zip(*parts, strict=False):
+        if len(set(chunks)) != 1:
+            break
+        prefix.append(chunks[0])
+    return "/".join(prefix[:-1] if len(prefix) == len(parts[0]) else prefix)
+
+
+def report(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)

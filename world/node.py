@@ -1,0 +1,295 @@
+"""The world as an OS process: ground truth, physics and radio, around the pure world step.
+
+Each tick it delivers every live robot's observation, collects commands and broadcasts, publishes
+ground truth and proximity events, puts the broadcasts through the channel model and integrates.
+
+- lockstep: tick k is integrated once every live robot's command and broadcast for k have arrived.
+  The run is then the in-process simulation, message for message.
+- realtime: ticks follow the wall clock; each robot's newest command is held. A robot-tick without
+  that tick's command is a missed tick; a command that arrives after its tick is counted as late.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from deploy.scenario import Scenario
+from deploy.simulate import initial_state
+from protocol.errors import DecodeError
+from protocol.keys import FleetKeys
+from protocol.messages import Broadcast, Command, Event, Truth
+from protocol.transport import (
+    DEFAULT_ENDPOINT,
+    Interrupted,
+    ProcessInfo,
+    await_tokens,
+    collect_info,
+    fleet_keys,
+    raise_on_signals,
+    serve_info,
+    zenoh_config,
+)
+from protocol.wire import (
+    decode_broadcast,
+    decode_command,
+    encode_event,
+    encode_observation,
+    encode_stamp,
+    encode_truth,
+)
+from world.model import Pending, Proximity, integrate, observe, proximity_events, transmit
+
+CLOCKS = ("lockstep", "realtime")
+LOCAL = ".world"
+"""Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
+
+
+@dataclass
+class LinkStats:
+    """What the world saw of the robots' traffic; published as `world/stats` at the end of the run."""
+
+    clock: str
+    ticks: int = 0
+    wall_time: float = 0.0
+    missed_ticks: int = 0
+    late_commands: int = 0
+    invalid: int = 0
+    latencies: list[float] = field(default_factory=list)
+
+    def as_map(self) -> dict[str, Any]:
+        lat = np.array(self.latencies) if self.latencies else None
+        return {
+            "version": 1,
+            "type": "stats",
+            "clock": self.clock,
+            "ticks": self.ticks,
+            "wall_time": self.wall_time,
+            "missed_ticks": self.missed_ticks,
+            "late_commands": self.late_commands,
+            "invalid": self.invalid,
+            "latency": None
+            if lat is None
+            else {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": len(lat)},
+        }
+
+
+class World:
+    """The world's state between messages; all physics and channel effects are the pure functions."""
+
+    def __init__(self, scenario: Scenario, session: Any, keys: FleetKeys, clock: str) -> None:
+        self.scenario, self.session, self.keys = scenario, session, keys
+        self.params = scenario.world_params()
+        self.ids = scenario.ids
+        self.rng = np.random.default_rng(scenario.run.seed)
+        self.state = initial_state(scenario)
+        self.pending: Pending = {}
+        self.close: Proximity = frozenset()
+        self.lost: set[str] = set()
+        self.commands: dict[str, Command] = {}
+        self.broadcasts: dict[str, Broadcast] = {}
+        self.fresh: dict[str, Broadcast] = {}
+        self.stats = LinkStats(clock)
+        self.published_at = 0.0
+        reliable: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+        self.obs_pubs = {rid: session.declare_publisher(keys.obs(rid), **reliable) for rid in self.ids}
+        self.truth_pub = session.declare_publisher(keys.truth, **reliable)
+
+    @property
+    def tick(self) -> int:
+        return self.state.tick
+
+    def begin_tick(self) -> None:
+        observations, self.pending = observe(self.params, self.state, self.pending, self.rng)
+        stamp = encode_stamp(self.state.time(self.params.dt))
+        self.published_at = time.perf_counter()
+        for rid in self.ids:
+            if rid not in self.lost:
+                self.obs_pubs[rid].put(encode_observation(observations[rid]), attachment=stamp)
+
+    def accept(self, key: str, payload: bytes) -> None:
+        """A sample on formation/<fleet>/robot/<id>/<kind>: validated, counted if bad, else kept."""
+        parts = key.rsplit("/", 2)
+        if len(parts) != 3 or parts[1] not in self.obs_pubs:
+            self.stats.invalid += 1
+            return
+        rid, kind = parts[1], parts[2]
+        try:
+            if kind == "cmd":
+                cmd = decode_command(payload)
+                if cmd.id != rid:
+                    raise DecodeError(f"command of {cmd.id!r} on the key of {rid!r}")
+                self._command(cmd)
+            elif kind == "pose":
+                b = decode_broadcast(payload)
+                if b.id != rid:
+                    raise DecodeError(f"broadcast of {b.id!r} on the key of {rid!r}")
+                known = self.broadcasts.get(rid)
+                if known is None or b.tick > known.tick:
+                    self.broadcasts[rid] = self.fresh[rid] = b
+            else:
+                self.stats.invalid += 1
+        except DecodeError:
+            self.stats.invalid += 1
+
+    def _command(self, cmd: Command) -> None:
+        if cmd.tick == self.tick:
+            self.stats.latencies.append(time.perf_counter() - self.published_at)
+        elif cmd.tick < self.tick:
+            self.stats.late_commands += 1
+        held = self.commands.get(cmd.id)
+        if held is None or cmd.tick > held.tick:
+            self.commands[cmd.id] = cmd
+
+    def ready(self) -> bool:
+        """Lockstep: every live robot's command and broadcast for this tick are in."""
+        k = self.tick
+        for rid in self.ids:
+            if rid in self.lost:
+                continue
+            cmd, b = self.commands.get(rid), self.broadcasts.get(rid)
+            if cmd is None or cmd.tick != k or b is None or b.tick != k:
+                return False
+        return True
+
+    def end_tick(self) -> None:
+        k, dt = self.tick, self.params.dt
+        t = self.state.time(dt)
+        applied: dict[str, tuple[float, float]] = {}
+        modes = []
+        for rid in self.ids:
+            cmd = self.commands.get(rid)
+            if rid in self.lost or cmd is None:
+                applied[rid] = (0.0, 0.0)
+                modes.append("hold")
+                continue
+            if cmd.tick != k:
+                self.stats.missed_ticks += 1
+            applied[rid] = (cmd.v, cmd.omega)
+            modes.append(cmd.mode)
+        live = tuple(rid not in self.lost for rid in self.ids)
+        truth = Truth(k, t, self.ids, self.state.poses, tuple(applied[rid] for rid in self.ids), tuple(modes), live)
+        stamp = encode_stamp(t)
+        self.truth_pub.put(encode_truth(truth), attachment=stamp)
+        events, self.close = proximity_events(self.params, self.state.poses, t, self.close)
+        for e in events:
+            self.publish_event(e)
+        self.pending = transmit(self.params, self.pending, k, self.fresh, self.rng)
+        self.fresh = {}
+        self.state = integrate(self.params, self.state, applied)
+        self.stats.ticks += 1
+
+    def publish_event(self, e: Event) -> None:
+        self.session.put(self.keys.event(e.kind, e.robot), encode_event(e), attachment=encode_stamp(e.t))
+
+
+class _Watcher(threading.Thread):
+    """Polls robot liveliness and, in realtime, the wall clock; wakes the world's inbox with a local sample.
+
+    Polling (every 5 ms) instead of a blocking recv: a zenoh receiver cannot be closed under a blocked reader.
+    """
+
+    def __init__(self, session: Any, keys: FleetKeys, world: World, period: float | None) -> None:
+        super().__init__(name="world-watcher", daemon=True)
+        self.world, self.period = world, period
+        self.alive = session.liveliness().declare_subscriber(
+            f"{keys.prefix}/alive/*", history=True, handler=zenoh.handlers.FifoChannel(1024)
+        )
+        self.wake = session.declare_publisher(
+            f"{keys.prefix}/robot/{LOCAL}/wake", allowed_destination=zenoh.Locality.SESSION_LOCAL
+        )
+        self.stopping = threading.Event()
+        self.start_time = 0.0
+        self.lost: list[str] = []
+
+    def run(self) -> None:
+        next_tick = 1
+        while not self.stopping.is_set():
+            woke = False
+            while (sample := self.alive.try_recv()) is not None:
+                rid = str(sample.key_expr).rsplit("/", 1)[-1]
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    self.lost.append(rid)
+                    woke = True
+            if self.period is not None and self.start_time:
+                due = self.start_time + next_tick * self.period
+                if time.perf_counter() >= due:
+                    self.wake.put(next_tick.to_bytes(8, "little"))
+                    next_tick += 1
+                    continue
+                wait = min(0.005, due - time.perf_counter())
+            else:
+                wait = 0.005
+            if woke:
+                self.wake.put(b"")
+            if wait > 0:
+                time.sleep(wait)
+
+    def close(self) -> None:
+        self.stopping.set()
+        self.join(2.0)
+        self.alive.undeclare()
+        self.wake.undeclare()
+
+
+def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
+    keys = fleet_keys(args)
+    raise_on_signals()
+    zcfg = zenoh_config(args, listen=[DEFAULT_ENDPOINT])
+    clock = args.clock
+    with zenoh.open(zcfg) as session:
+        inbox = session.declare_subscriber(f"{keys.prefix}/robot/**", zenoh.handlers.FifoChannel(1 << 16))
+        info = serve_info(session, keys, ProcessInfo.here("world", "world"))
+        token = session.liveliness().declare_token(keys.service("world"))
+        world = World(scenario, session, keys, clock)
+        watcher = _Watcher(session, keys, world, scenario.run.dt if clock == "realtime" else None)
+        try:
+            wanted = {keys.alive(rid) for rid in scenario.ids} | {keys.service(s) for s in args.await_service or ()}
+            await_tokens(session, wanted, args.start_timeout, "world")
+            roster = collect_info(session, keys)
+            session.put(keys.roster, msgpack.packb({"version": 1, "type": "roster", "processes": roster}))
+            watcher.start()
+            _loop(world, inbox, watcher, scenario.run.ticks, clock)
+            session.put(keys.stats, msgpack.packb(world.stats.as_map()))
+            world.publish_event(Event("end", world.state.time(scenario.run.dt), "", f"{world.stats.ticks} ticks"))
+            for rid in scenario.ids:
+                session.put(keys.end(rid), b"")
+        except Interrupted:
+            pass
+        finally:
+            watcher.close()
+            token.undeclare()
+            info.undeclare()
+    return 0
+
+
+def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str) -> None:
+    started = time.perf_counter()
+    watcher.start_time = started
+    lockstep = clock == "lockstep"
+    world.begin_tick()
+    while world.tick < ticks:
+        sample = inbox.recv()
+        key = str(sample.key_expr)
+        if f"/{LOCAL}/" in key:
+            world.lost.update(watcher.lost)
+            if not lockstep and len(sample.payload) == 8:
+                _advance(world, ticks)
+        else:
+            world.accept(key, sample.payload.to_bytes())
+        if lockstep and world.ready():
+            _advance(world, ticks)
+    world.stats.wall_time = time.perf_counter() - started
+
+
+def _advance(world: World, ticks: int) -> None:
+    world.end_tick()
+    if world.tick < ticks:
+        world.begin_tick()

@@ -18,9 +18,9 @@ from typing import IO, Any
 import msgpack
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.stream_reader import StreamReader
 from mcap.records import Attachment, Message, Metadata
 from mcap.records import Channel as ChannelRecord
+from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -68,7 +68,9 @@ class LogWriter:
     def write(self, key: str, data: bytes, log_time: int, publish_time: int) -> None:
         channel = self._channels.get(key)
         if channel is None:
-            channel = self._writer.register_channel(topic=key, message_encoding=MessageEncoding.MessagePack, schema_id=0)
+            channel = self._writer.register_channel(
+                topic=key, message_encoding=MessageEncoding.MessagePack, schema_id=0
+            )
             self._channels[key] = channel
         sequence = self._sequence.get(channel, 0)
         self._sequence[channel] = sequence + 1

@@ -82,10 +82,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     window = _window(args.window)
     path = _scenario_path(args)
     scenario = load_scenario(path, args.set or (), args.controller)
-    if args.out is None:
-        result = simulate(scenario)
-    else:
-        result = _simulate_to_log(scenario, path, args)
+    result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
     _print_summary(result.summary(window), args.json)
     return 0
 
@@ -100,7 +97,8 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
 
     writer = LogWriter(Path(args.out))
     writer.attach(SCENARIO_ATTACHMENT, Path(path).read_bytes())
-    writer.metadata(RUN_METADATA, run_metadata(path, list(args.set or ()), args.controller, fleet="default", clock="simulate"))
+    metadata = run_metadata(path, list(args.set or ()), args.controller, fleet="default", clock="simulate")
+    writer.metadata(RUN_METADATA, metadata)
 
     def sink(key: str, data: bytes, t: float) -> None:
         writer.write(key, data, time.time_ns(), round(t * 1e9))
@@ -214,7 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--scenario", required=True, help="scenario TOML file")
             p.add_argument(
-                "--await", dest="await_service", action="append", metavar="SERVICE",
+                "--await",
+                dest="await_service",
+                action="append",
+                metavar="SERVICE",
                 help="wait for this service (recorder) to be up before starting",
             )
             p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the others")

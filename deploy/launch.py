@@ -66,7 +66,8 @@ class Launch:
     def start(self) -> str:
         endpoint = self.endpoint
         common = self._common()
-        self._spawn("recorder", ["record", "--out", str(self.out), "--clock", self.clock, "--connect", endpoint, *common])
+        recorder = ["record", "--out", str(self.out), "--clock", self.clock]
+        self._spawn("recorder", [*recorder, "--connect", endpoint, *common])
         self._spawn("world", ["world", "--clock", self.clock, "--listen", endpoint, "--await", "recorder", *common])
         for rid in self.scenario.ids:
             self._spawn(rid, ["agent", "--id", rid, "--connect", endpoint, "--await", "recorder", *common])
@@ -156,9 +157,7 @@ class Progress(threading.Thread):
         self.join(3.0)
 
 
-def summary_from_log(
-    scenario: Scenario, log: RunLog, window: tuple[float, float] | None = None
-) -> dict[str, Any]:
+def summary_from_log(scenario: Scenario, log: RunLog, window: tuple[float, float] | None = None) -> dict[str, Any]:
     """The summary document of a run, computed from its recording alone (plus the scenario)."""
     traj = Trajectory.from_truth(
         log.truths, scenario.run.dt, {r.id: r.offset for r in scenario.followers}, scenario.leader.id

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import queue
 import signal
 import threading
 import time
@@ -24,6 +23,7 @@ from analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, Lo
 from protocol.transport import DEFAULT_ENDPOINT, LOOPBACK_ANY_PORT, ProcessInfo, fleet_keys, serve_info, zenoh_config
 from protocol.wire import decode_stamp
 
+IDLE_SLEEP = 0.001
 END_GRACE = 0.5
 """Seconds the recorder keeps listening after the world's end event, for samples still in flight."""
 
@@ -44,57 +44,48 @@ def run_recorder(args: argparse.Namespace) -> int:
         RUN_METADATA,
         run_metadata(args.scenario or "", list(args.set or ()), args.controller, fleet=keys.fleet, clock=args.clock),
     )
-    inbox: queue.SimpleQueue[tuple[int, str, bytes, bytes | None]] = queue.SimpleQueue()
-
-    def receive(sample: Any) -> None:
-        attachment = sample.attachment
-        inbox.put(
-            (
-                time.time_ns(),
-                str(sample.key_expr),
-                sample.payload.to_bytes(),
-                attachment.to_bytes() if attachment is not None else None,
-            )
-        )
-
     roster: dict[str, Any] = {}
     end_key = keys.event("end")
     try:
         zcfg = zenoh_config(args, listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])
         with zenoh.open(zcfg) as session:
-            sub = session.declare_subscriber(keys.everything, receive)
+            # A FIFO drained by this thread: no Python callback (and no GIL hand-off) per sample.
+            sub = session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(1 << 18))
             info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
             token = session.liveliness().declare_token(keys.service("recorder"))
             ending_at = None
             while not stopping.is_set():
-                if ending_at is not None and time.monotonic() > ending_at:
-                    break
-                try:
-                    log_time, key, payload, attachment = inbox.get(timeout=0.1)
-                except queue.Empty:
+                sample = sub.try_recv()
+                if sample is None:
                     writer.maybe_flush()
+                    if ending_at is not None and time.monotonic() > ending_at:
+                        break
+                    time.sleep(IDLE_SLEEP)
                     continue
-                sim = decode_stamp(attachment)
-                writer.write(key, payload, log_time, sim if sim is not None else log_time)
-                writer.maybe_flush()
+                key = _write(writer, sample)
                 if key == keys.roster:
-                    roster = _roster(payload)
+                    roster = _roster(sample.payload.to_bytes())
                 elif key == end_key and ending_at is None:
                     ending_at = time.monotonic() + END_GRACE
             token.undeclare()
             info.undeclare()
+            while (sample := sub.try_recv()) is not None:  # what arrived before we stopped listening
+                _write(writer, sample)
             sub.undeclare()
-        while True:  # what arrived before the subscriber went away
-            try:
-                log_time, key, payload, attachment = inbox.get_nowait()
-            except queue.Empty:
-                break
-            sim = decode_stamp(attachment)
-            writer.write(key, payload, log_time, sim if sim is not None else log_time)
     finally:
         writer.metadata(PROCESS_METADATA, {name: json.dumps(entry) for name, entry in roster.items()})
         writer.finish()
     return 0
+
+
+def _write(writer: LogWriter, sample: Any) -> str:
+    log_time = time.time_ns()
+    key = str(sample.key_expr)
+    attachment = sample.attachment
+    sim = decode_stamp(attachment.to_bytes()) if attachment is not None else None
+    writer.write(key, sample.payload.to_bytes(), log_time, sim if sim is not None else log_time)
+    writer.maybe_flush()
+    return key
 
 
 def _roster(payload: bytes) -> dict[str, Any]:

@@ -23,14 +23,6 @@ MAX_TEXT = 256
 MAX_COORD = 1e9
 MAX_TICK = 1 << 53
 
-_UNPACK_LIMITS = {
-    "max_str_len": 4096,
-    "max_bin_len": 0,
-    "max_array_len": MAX_NEIGHBOURS,
-    "max_map_len": 64,
-    "max_ext_len": 0,
-}
-
 
 def _pose_map(b: Broadcast) -> dict[str, Any]:
     return {
@@ -122,24 +114,18 @@ def decode_broadcast(data: bytes) -> Broadcast:
 
 def decode_command(data: bytes) -> Command:
     doc = _envelope(data, "cmd")
-    return Command(_text(doc, "id"), _tick(doc, "tick"), _number(doc, "v"), _number(doc, "omega"), _mode(doc))
+    v, omega = _numbers(doc, _POSE_NUMBERS[4:])
+    return Command(_text(doc, "id"), _tick(doc, "tick"), v, omega, _mode(doc))
 
 
 def decode_observation(data: bytes) -> Observation:
     doc = _envelope(data, "obs")
     raw = doc.get("neighbours")
-    if not isinstance(raw, list):
-        raise DecodeError("neighbours: must be an array")
+    if not isinstance(raw, list) or len(raw) > MAX_NEIGHBOURS:
+        raise DecodeError(f"neighbours: must be an array of at most {MAX_NEIGHBOURS}")
     neighbours = tuple(_broadcast(_as_map(item, f"neighbours[{i}]"), f"neighbours[{i}].") for i, item in enumerate(raw))
-    return Observation(
-        _text(doc, "id"),
-        _tick(doc, "tick"),
-        _number(doc, "t"),
-        _number(doc, "x"),
-        _number(doc, "y"),
-        _number(doc, "theta"),
-        neighbours,
-    )
+    t, x, y, theta = _numbers(doc, _POSE_NUMBERS[:4])
+    return Observation(_text(doc, "id"), _tick(doc, "tick"), t, x, y, theta, neighbours)
 
 
 def decode_event(data: bytes) -> Event:
@@ -152,8 +138,8 @@ def decode_event(data: bytes) -> Event:
 def decode_truth(data: bytes) -> Truth:
     doc = _envelope(data, "truth")
     ids = doc.get("ids")
-    if not isinstance(ids, list) or not ids:
-        raise DecodeError("ids: must be a non-empty array")
+    if not isinstance(ids, list) or not ids or len(ids) > MAX_NEIGHBOURS:
+        raise DecodeError(f"ids: must be a non-empty array of at most {MAX_NEIGHBOURS}")
     n = len(ids)
     names = tuple(_text({"id": rid}, "id", where=f"ids[{i}].") for i, rid in enumerate(ids))
     columns = {key: _column(doc, key, n) for key in ("x", "y", "theta", "v", "omega")}
@@ -187,7 +173,8 @@ def _envelope(data: bytes, kind: str) -> dict[str, Any]:
     if len(data) > MAX_PAYLOAD:
         raise DecodeError(f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD}")
     try:
-        doc = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, **_UNPACK_LIMITS)
+        # msgpack bounds every container by the payload's length, and the payload is bounded above.
+        doc = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises many types on hostile input; all mean "not a message"
         raise DecodeError(f"not msgpack: {type(exc).__name__}") from None
     doc = _as_map(doc, "payload")
@@ -204,23 +191,36 @@ def _as_map(value: Any, where: str) -> dict[str, Any]:
     return value
 
 
+_POSE_NUMBERS = ("t", "x", "y", "theta", "v", "omega")
+
+
 def _broadcast(doc: dict[str, Any], where: str) -> Broadcast:
     leaders = doc.get("leaders")
     if not isinstance(leaders, list) or len(leaders) > MAX_LEADERS or not all(isinstance(s, str) for s in leaders):
         raise DecodeError(f"{where}leaders: must be an array of at most {MAX_LEADERS} strings")
+    t, x, y, theta, v, omega = _numbers(doc, _POSE_NUMBERS, where)
     return Broadcast(
         _text(doc, "id", where=where),
         _tick(doc, "tick", where),
-        _number(doc, "t", where),
-        _number(doc, "x", where),
-        _number(doc, "y", where),
-        _number(doc, "theta", where),
-        _number(doc, "v", where),
-        _number(doc, "omega", where),
+        t,
+        x,
+        y,
+        theta,
+        v,
+        omega,
         _tick(doc, "priority", where),
         _mode(doc, where),
         tuple(s[:MAX_TEXT] for s in leaders),
     )
+
+
+def _numbers(doc: dict[str, Any], keys: tuple[str, ...], where: str = "") -> list[float]:
+    """Several numeric fields at once; the common case (all finite floats in range) takes one pass."""
+    values = [doc.get(key) for key in keys]
+    for value in values:
+        if type(value) is not float or not -MAX_COORD <= value <= MAX_COORD:  # NaN fails the comparison too
+            return [_number(doc, key, where) for key in keys]
+    return values  # type: ignore[return-value]
 
 
 def _number(doc: dict[str, Any], key: str, where: str = "") -> float:

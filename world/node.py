@@ -159,7 +159,8 @@ class World:
                 return False
         return True
 
-    def end_tick(self) -> None:
+    def end_tick(self) -> Truth:
+        """Integrate this tick; returns its ground truth, to publish once the next tick is under way."""
         k, dt = self.tick, self.params.dt
         t = self.state.time(dt)
         applied: dict[str, tuple[float, float]] = {}
@@ -176,15 +177,18 @@ class World:
             modes.append(cmd.mode)
         live = tuple(rid not in self.lost for rid in self.ids)
         truth = Truth(k, t, self.ids, self.state.poses, tuple(applied[rid] for rid in self.ids), tuple(modes), live)
-        stamp = encode_stamp(t)
-        self.truth_pub.put(encode_truth(truth), attachment=stamp)
-        events, self.close = proximity_events(self.params, self.state.poses, t, self.close)
-        for e in events:
-            self.publish_event(e)
         self.pending = transmit(self.params, self.pending, k, self.fresh, self.rng)
         self.fresh = {}
         self.state = integrate(self.params, self.state, applied)
         self.stats.ticks += 1
+        return truth
+
+    def publish_truth(self, truth: Truth) -> None:
+        """Ground truth and proximity events of a finished tick: off the critical path of the next one."""
+        self.truth_pub.put(encode_truth(truth), attachment=encode_stamp(truth.t))
+        events, self.close = proximity_events(self.params, truth.poses, truth.t, self.close)
+        for e in events:
+            self.publish_event(e)
 
     def publish_event(self, e: Event) -> None:
         self.session.put(self.keys.event(e.kind, e.robot), encode_event(e), attachment=encode_stamp(e.t))
@@ -290,6 +294,7 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str) -
 
 
 def _advance(world: World, ticks: int) -> None:
-    world.end_tick()
+    truth = world.end_tick()
     if world.tick < ticks:
         world.begin_tick()
+    world.publish_truth(truth)

@@ -1,4 +1,4 @@
-"""The world step: exact integration, range filtering, the (40) perturbation, seeded noise."""
+"""The world step: exact integration, delay and loss, range filtering, the (40) perturbation, seeded noise."""
 
 from __future__ import annotations
 
@@ -9,11 +9,25 @@ import pytest
 
 from protocol.messages import Broadcast
 from protocol.unicycle import arc_step
-from world.model import ChannelParams, Perturbation, WorldParams, WorldState, integrate, observe
+from world.model import (
+    ChannelParams,
+    Perturbation,
+    WorldParams,
+    WorldState,
+    integrate,
+    observe,
+    proximity_events,
+    transmit,
+)
 
 
-def broadcast(rid: str, x: float, y: float, t: float = 0.0, priority: int = 0) -> Broadcast:
-    return Broadcast(rid, 0, t, x, y, 0.0, 1.0, 0.0, priority, "vr")
+def broadcast(rid: str, x: float, y: float, t: float = 0.0, priority: int = 0, tick: int = 0) -> Broadcast:
+    return Broadcast(rid, tick, t, x, y, 0.0, 1.0, 0.0, priority, "vr")
+
+
+def in_flight(params: WorldParams, state: WorldState, heard: dict[str, Broadcast], rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    """The broadcasts of the previous tick, transmitted so that they arrive at state.tick."""
+    return transmit(params, {}, state.tick - 1, heard, rng)
 
 
 def test_integrate_is_the_exact_arc_and_a_missing_command_stands_still() -> None:
@@ -29,7 +43,8 @@ def test_observations_carry_own_pose_and_only_neighbours_in_range(rng: np.random
     params = WorldParams(("A", "B", "C"), 0.1, ChannelParams(range=10.0))
     state = WorldState(2, ((0.0, 0.0, 0.0), (6.0, 0.0, 0.0), (20.0, 0.0, 0.0)))
     heard = {rid: broadcast(rid, *state.poses[i][:2]) for i, rid in enumerate(params.ids)}
-    obs = observe(params, state, heard, rng)
+    obs, remaining = observe(params, state, in_flight(params, state, heard, rng), rng)
+    assert remaining == {}
     assert obs["A"].pose == (0.0, 0.0, 0.0) and obs["A"].t == pytest.approx(0.2)
     assert [b.id for b in obs["A"].neighbours] == ["B"]
     assert [b.id for b in obs["B"].neighbours] == ["A"]
@@ -42,19 +57,69 @@ def test_perturbation_40_is_applied_to_the_broadcast_as_heard(rng: np.random.Gen
     state = WorldState(0, ((1.0, 2.0, 0.3), (9.0, 0.0, 0.0)))
     t = 0.37
     heard = {"A": Broadcast("A", 37, t, 1.0, 2.0, 0.3, 2.5, 0.0, 0, "lead"), "B": broadcast("B", 9.0, 0.0, t, 1)}
-    got = observe(params, state, heard, rng)["B"].neighbours[0]
+    obs, _ = observe(params, state, in_flight(params, state, heard, rng), rng)
+    got = obs["B"].neighbours[0]
     s = math.sin(3.0 * t)
     assert got.pose == pytest.approx((1.0 + 0.5 * s, 2.0 + 0.5 * s, 0.3 + 0.2 * s))
-    assert observe(params, state, heard, rng)["A"].neighbours[0].pose == (9.0, 0.0, 0.0)
+    assert obs["A"].neighbours[0].pose == (9.0, 0.0, 0.0)
 
 
 def test_noise_is_seeded() -> None:
     params = WorldParams(("A", "B"), 0.01, ChannelParams(own_sigma=(0.1, 0.1, 0.01), neighbour_sigma=(0.2, 0.2, 0.0)))
     state = WorldState(0, ((0.0, 0.0, 0.0), (5.0, 0.0, 0.0)))
     heard = {"A": broadcast("A", 0.0, 0.0), "B": broadcast("B", 5.0, 0.0)}
-    one = observe(params, state, heard, np.random.default_rng(5))
-    two = observe(params, state, heard, np.random.default_rng(5))
-    three = observe(params, state, heard, np.random.default_rng(6))
+    pending = transmit(params, {}, -1, heard, np.random.default_rng(0))
+    one = observe(params, state, pending, np.random.default_rng(5))
+    two = observe(params, state, pending, np.random.default_rng(5))
+    three = observe(params, state, pending, np.random.default_rng(6))
     assert one == two
     assert one != three
-    assert one["A"].pose != (0.0, 0.0, 0.0)
+    assert one[0]["A"].pose != (0.0, 0.0, 0.0)
+
+
+def test_delay_holds_a_broadcast_for_its_ticks_then_delivers_it_once(rng: np.random.Generator) -> None:
+    params = WorldParams(("A", "B"), 0.01, ChannelParams(delay=0.05))
+    assert params.channel.lag_ticks(params.dt) == 6
+    pending = transmit(params, {}, 10, {"A": broadcast("A", 0.0, 0.0, 0.10, tick=10)}, rng)
+    delivered = []
+    for tick in range(11, 20):
+        obs, pending = observe(params, WorldState(tick, ((0.0, 0.0, 0.0), (5.0, 0.0, 0.0))), pending, rng)
+        delivered += [(tick, b.id) for b in obs["B"].neighbours]
+        assert obs["A"].neighbours == ()
+    assert delivered == [(16, "A")]
+    assert pending == {}
+
+
+@pytest.mark.parametrize("p", [0.0, 0.3, 1.0])
+def test_loss_drops_each_link_with_its_probability(p: float) -> None:
+    ids = tuple(f"R{i}" for i in range(5))
+    params = WorldParams(ids, 0.01, ChannelParams(loss=p))
+    heard = {rid: broadcast(rid, float(i), 0.0) for i, rid in enumerate(ids)}
+    rng = np.random.default_rng(3)
+    trials, arrived = 400, 0
+    for _ in range(trials):
+        rows = transmit(params, {}, 0, heard, rng)[1]
+        arrived += sum(len(row) for row in rows)
+    links = trials * len(ids) * (len(ids) - 1)
+    # The delivered fraction has a binomial standard deviation of at most 0.0056 here: over 5 sigma.
+    assert arrived / links == pytest.approx(1.0 - p, abs=0.03)
+
+
+def test_proximity_events_fire_once_on_entry_per_level() -> None:
+    params = WorldParams(("A", "B"), 0.01, contact_distance=6.0, unsafe_distance=8.0)
+    far, unsafe, contact = (
+        ((0.0, 0.0, 0.0), (9.0, 0.0, 0.0)),
+        ((0.0, 0.0, 0.0), (7.0, 0.0, 0.0)),
+        (
+            (0.0, 0.0, 0.0),
+            (5.0, 0.0, 0.0),
+        ),
+    )
+    events, close = proximity_events(params, far, 0.0, frozenset())
+    assert events == [] and close == frozenset()
+    events, close = proximity_events(params, unsafe, 0.1, close)
+    assert [e.kind for e in events] == ["unsafe"] and events[0].detail.startswith("A-B at 7.000")
+    events, close = proximity_events(params, contact, 0.2, close)
+    assert [e.kind for e in events] == ["contact"]
+    events, close = proximity_events(params, contact, 0.3, close)
+    assert events == []

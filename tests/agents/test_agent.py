@@ -1,0 +1,49 @@
+"""The agent step's memory of neighbours: newest broadcast wins, a lost message is bridged, old data expires."""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.agent import AgentState, agent_step, peers_now, remember
+from protocol.messages import Broadcast, Observation
+from protocol.unicycle import arc_step
+from tests.conftest import scenario
+
+
+def b(rid: str, tick: int, x: float = 0.0, priority: int = 0) -> Broadcast:
+    return Broadcast(rid, tick, tick * 0.01, x, 0.0, 0.0, 2.0, 0.1, priority, "lead")
+
+
+def obs(tick: int, *neighbours: Broadcast) -> Observation:
+    return Observation("F1", tick, tick * 0.01, 0.0, -10.0, 0.0, neighbours)
+
+
+def test_remember_keeps_the_newest_broadcast_per_neighbour_even_when_reordered() -> None:
+    heard = remember((), obs(5, b("R", 4, 1.0), b("F2", 4, 3.0)), max_age=0.5)
+    heard = remember(heard, obs(6, b("R", 3, 9.0)), max_age=0.5)
+    assert {m.id: m.x for m in heard} == {"R": 1.0, "F2": 3.0}
+    heard = remember(heard, obs(7, b("R", 6, 2.0)), max_age=0.5)
+    assert {m.id: m.x for m in heard} == {"R": 2.0, "F2": 3.0}
+
+
+def test_remember_forgets_data_older_than_max_age_and_ignores_its_own_echo() -> None:
+    heard = remember((), obs(10, b("R", 9), Broadcast("F1", 9, 0.09, 0, 0, 0, 0, 0, 1, "vr")), max_age=0.05)
+    assert [m.id for m in heard] == ["R"]
+    assert [m.id for m in remember(heard, obs(13), 0.05)] == ["R"]  # 0.04 s old: still used
+    assert remember(heard, obs(15), 0.05) == ()  # 0.06 s old: never used
+
+
+def test_peers_are_predicted_along_their_arc_to_the_observation_time() -> None:
+    (peer,) = peers_now((b("R", 10, 5.0),), 0.13)
+    assert (peer.x, peer.y, peer.theta) == pytest.approx(arc_step(5.0, 0.0, 0.0, 2.0, 0.1, 0.03))
+
+
+def test_a_lost_broadcast_is_bridged_instead_of_dropping_to_hold() -> None:
+    sc = scenario("column")
+    cfg = sc.agent_config("F1")
+    r = sc.robot("R")
+    leader = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead")
+    first = agent_step(cfg, AgentState(), Observation("F1", 1, 0.01, *sc.robot("F1").pose, (leader,)))
+    second = agent_step(cfg, first.state, Observation("F1", 2, 0.02, *sc.robot("F1").pose, ()))
+    assert first.command.mode != "hold" and second.command.mode == first.command.mode
+    assert second.command.v != 0.0

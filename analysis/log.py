@@ -9,6 +9,7 @@ part (pid and host per robot) are metadata records.
 from __future__ import annotations
 
 import json
+import struct
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -35,6 +36,10 @@ RUN_METADATA = "run"
 PROCESS_METADATA = "processes"
 FLUSH_INTERVAL = 0.5
 """Seconds between flushes: a killed writer loses at most this much (plus the sample in hand)."""
+
+
+_TRUNCATED = (McapError, EOFError, ValueError, KeyError, AssertionError, struct.error)
+"""What the mcap readers raise on a file that ends early (its writer was killed or it was cut)."""
 
 
 class LogError(FormationError, OSError):
@@ -148,7 +153,7 @@ def _stream_records(path: Path) -> Iterator[tuple[ChannelRecord, Message] | Meta
                     yield channels[record.channel_id], record
                 elif isinstance(record, Metadata | Attachment):
                     yield record
-        except (McapError, EOFError, ValueError, KeyError):
+        except _TRUNCATED:
             return
 
 
@@ -160,7 +165,7 @@ def read_run(path: str | Path) -> RunLog:
     complete = True
     try:
         records = list(_records(path))
-    except (McapError, EOFError, ValueError, KeyError, AssertionError):
+    except _TRUNCATED:
         complete = False
         records = list(_stream_records(path))
     truths: dict[int, Truth] = {}

@@ -263,8 +263,9 @@ def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
             _loop(world, inbox, watcher, scenario.run.ticks, clock)
             session.put(keys.stats, msgpack.packb(world.stats.as_map()))
             world.publish_event(Event("end", world.state.time(scenario.run.dt), "", f"{world.stats.ticks} ticks"))
+            end = msgpack.packb({"version": 1, "type": "end", "tick": world.tick})
             for rid in scenario.ids:
-                session.put(keys.end(rid), b"")
+                session.put(keys.end(rid), end)
         except Interrupted:
             pass
         finally:

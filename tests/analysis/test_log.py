@@ -1,0 +1,78 @@
+"""The MCAP run log: what is written is read back, and an unfinished file is read up to its last complete chunk."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, read_run, run_metadata
+from protocol.messages import Truth
+from protocol.wire import encode_truth
+
+IDS = ("R", "F1")
+
+
+def truth(k: int) -> Truth:
+    return Truth(
+        k, k * 0.01, IDS, ((k, 0.0, 0.0), (k - 15.0, 0.0, 0.0)), ((2.5, 0.0),) * 2, ("lead", "vr"), (True,) * 2
+    )
+
+
+def write_log(path: Path, ticks: int, flush_every: int = 0) -> None:
+    writer = LogWriter(path, flush_interval=0.0 if flush_every else 3600.0)
+    writer.attach(SCENARIO_ATTACHMENT, b"[run]\nduration = 1.0\n")
+    writer.metadata(RUN_METADATA, run_metadata("column.toml", ["run.seed=3"], None, clock="lockstep"))
+    for k in range(ticks):
+        writer.write("formation/default/world/truth", encode_truth(truth(k)), 1000 + k, k * 10_000_000)
+        writer.write("formation/default/robot/F1/cmd", b"\x80", 1000 + k, k * 10_000_000)
+        if flush_every and k % flush_every == flush_every - 1:
+            writer.maybe_flush()
+    writer.metadata(PROCESS_METADATA, {"F1": json.dumps({"role": "agent", "pid": 42, "host": "h"})})
+    writer.finish()
+
+
+def test_a_finished_log_reads_back_completely(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    write_log(path, 300)
+    log = read_run(path)
+    assert log.complete and log.invalid == 0
+    assert [g.tick for g in log.truths] == list(range(300)) and log.truths[7] == truth(7)
+    assert log.counts == {"formation/default/world/truth": 300, "formation/default/robot/F1/cmd": 300}
+    assert log.run["overrides"] == '["run.seed=3"]' and log.run["clock"] == "lockstep"
+    assert log.processes == {"F1": {"role": "agent", "pid": 42, "host": "h"}}
+    assert log.scenario_text == "[run]\nduration = 1.0\n"
+    with open(path, "rb") as f:
+        channel = next(iter(make_reader(f).get_summary().channels.values()))  # type: ignore[union-attr]
+    assert channel.message_encoding == "msgpack"
+
+
+@pytest.mark.parametrize("fraction", [0.2, 0.5, 0.77, 0.999])
+def test_a_log_cut_at_any_byte_is_read_up_to_its_last_complete_chunk(tmp_path: Path, fraction: float) -> None:
+    whole = tmp_path / "whole.mcap"
+    write_log(whole, 1000, flush_every=50)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * fraction)])
+    log = read_run(cut)
+    assert not log.complete
+    ticks = [g.tick for g in log.truths]
+    assert ticks == list(range(len(ticks)))
+    # Chunks hold 50 ticks; everything before the cut chunk survives.
+    assert len(ticks) >= int(1000 * fraction) - 100
+
+
+def test_the_writer_flushes_on_its_timer(tmp_path: Path) -> None:
+    path = tmp_path / "live.mcap"
+    writer = LogWriter(path, flush_interval=0.05)
+    writer.write("k", b"\x80", 1, 1)
+    writer.maybe_flush()
+    before = path.stat().st_size
+    time.sleep(0.06)
+    writer.write("k", b"\x80", 2, 2)
+    writer.maybe_flush()
+    assert path.stat().st_size > before
+    writer.finish()

@@ -1,0 +1,68 @@
+"""Realtime clock: wall time against simulated time, latency and missed ticks, and this machine's own timer jitter.
+
+    python bench/realtime.py [--duration 30]
+
+Runs `formation run column.toml --clock realtime` and, in the same run, a bare Python loop that only
+sleeps to the same 10 ms tick deadlines (nothing else: the ceiling of any Python realtime loop here).
+A world tick handled more than dt late makes the robots miss it, so the bare loop's fraction of
+deadlines overshot by more than dt is what the runtime's missed-tick fraction should be compared with.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def bare_timer(duration: float, dt: float) -> np.ndarray:
+    """Lateness (s) of each deadline of a loop that sleeps to t0 + k dt, as the world's clock thread does."""
+    lateness = []
+    start = time.perf_counter()
+    for k in range(1, round(duration / dt) + 1):
+        due = start + k * dt
+        while (now := time.perf_counter()) < due:
+            time.sleep(min(0.005, due - now))
+        lateness.append(time.perf_counter() - due)
+    return np.array(lateness)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--duration", type=float, default=30.0)
+    args = parser.parse_args()
+    from deploy.scenario import bundled
+
+    with tempfile.TemporaryDirectory() as tmp:
+        done = subprocess.run(
+            [
+                sys.executable, "-m", "deploy.cli", "run", str(bundled("column")), "--clock", "realtime",
+                "--json", "--quiet", "--set", f"run.duration={args.duration}", "--out", f"{tmp}/rt.mcap",
+            ],
+            check=True, capture_output=True, text=True,
+        )  # fmt: skip
+    doc = json.loads(done.stdout)
+    robot_ticks = doc["ticks"] * len(doc["robots"])
+    late = bare_timer(args.duration, doc["dt"])
+    print(f"formation run --clock realtime, column, {args.duration:g} s simulated:")
+    print(f"  wall time {doc['wall_time']:.3f} s ({100 * (doc['wall_time'] / args.duration - 1):+.2f} %)")
+    p50, p99 = doc["latency"]["p50"] * 1e3, doc["latency"]["p99"] * 1e3
+    print(f"  latency observation -> command: p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+    missed = doc["missed_ticks"]
+    print(f"  missed robot-ticks {missed} of {robot_ticks} ({100 * missed / robot_ticks:.1f} %)")
+    print(f"  contacts {doc['contacts']}, converged {doc['converged']}")
+    print("bare 10 ms sleep loop, same machine, same length, alone:")
+    print(
+        f"  lateness p50 {np.percentile(late, 50) * 1e3:.2f} ms, p99 {np.percentile(late, 99) * 1e3:.2f} ms, "
+        f"max {late.max() * 1e3:.1f} ms; deadlines overshot by more than dt: {100 * np.mean(late > doc['dt']):.1f} %"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -19,15 +19,15 @@ from typing import IO, Any
 import msgpack
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Attachment, Message, Metadata
+from mcap.records import Attachment, Message, Metadata, Schema
 from mcap.records import Channel as ChannelRecord
 from mcap.stream_reader import StreamReader
-from mcap.well_known import MessageEncoding
+from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from protocol.errors import FormationError
-from protocol.messages import Truth
-from protocol.wire import decode_truth
+from protocol.messages import Event, Truth
+from protocol.wire import decode_event, decode_truth
 
 PROFILE = "formation"
 LIBRARY = "formation 0.1"
@@ -84,6 +84,15 @@ class LogWriter:
         )
         self.messages += 1
 
+    def json_channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> None:
+        """Register a json channel with a jsonschema (what Foxglove and Lichtblick decode)."""
+        schema_id = self._writer.register_schema(
+            name=schema_name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(schema).encode()
+        )
+        self._channels[topic] = self._writer.register_channel(
+            topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+        )
+
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name=name, data=values)
 
@@ -114,7 +123,8 @@ def run_metadata(scenario_source: str, overrides: list[str], controller: str | N
 
 @dataclass
 class RunLog:
-    """Everything a tool needs from a log: ground truth in tick order, settings, processes, counts."""
+    """Everything the tools need from a log, gathered in one pass: ground truth in tick order, settings,
+    processes, and per channel the counts and the timing of observations and commands."""
 
     path: Path
     truths: list[Truth]
@@ -126,31 +136,48 @@ class RunLog:
     invalid: int = 0
     stats: dict[str, Any] | None = None
     """The world's `world/stats` sample: clock, wall time, latency, missed ticks."""
+    events: list[Event] = field(default_factory=list)
+    latencies: dict[str, list[float]] = field(default_factory=dict)
+    """Per robot, seconds from an observation's receipt to the receipt of the command for the same tick."""
+    unanswered: dict[str, int] = field(default_factory=dict)
+    """Per robot, observations in the log with no command for their tick."""
+    bytes_read: int = 0
 
 
-def _records(path: Path) -> Iterator[tuple[ChannelRecord, Message] | Metadata | Attachment]:
-    """Every message, metadata and attachment record of a finished log, in file order."""
+Record = tuple[Schema | None, ChannelRecord, Message] | Metadata | Attachment
+
+
+def has_summary(path: Path) -> bool:
+    """Whether the file was finished (footer and summary written), so that it can be read by seeking."""
+    try:
+        with open(path, "rb") as stream:
+            return make_reader(stream).get_summary() is not None
+    except _TRUNCATED:
+        return False
+
+
+def records(path: Path, complete: bool) -> Iterator[Record]:
+    """Every message (with its schema and channel), metadata and attachment record of a log. An unfinished
+    log is read in file order up to its first incomplete record."""
     with open(path, "rb") as stream:
-        reader = make_reader(stream)
-        if reader.get_summary() is None:
-            raise McapError("no summary section")
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            del schema
-            yield channel, message
-        yield from reader.iter_metadata()
-        yield from reader.iter_attachments()
-
-
-def _stream_records(path: Path) -> Iterator[tuple[ChannelRecord, Message] | Metadata | Attachment]:
-    """The records of an unfinished log (writer killed), up to the first incomplete one."""
-    channels: dict[int, ChannelRecord] = {}
-    with open(path, "rb") as stream:
+        if complete:
+            reader = make_reader(stream)
+            yield from reader.iter_messages(log_time_order=False)
+            yield from reader.iter_metadata()
+            yield from reader.iter_attachments()
+            return
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, ChannelRecord] = {}
         try:
             for record in StreamReader(stream, skip_magic=False).records:
-                if isinstance(record, ChannelRecord):
+                if isinstance(record, Message):
+                    channel = channels.get(record.channel_id)
+                    if channel is not None:
+                        yield schemas.get(channel.schema_id), channel, record
+                elif isinstance(record, ChannelRecord):
                     channels[record.id] = record
-                elif isinstance(record, Message) and record.channel_id in channels:
-                    yield channels[record.channel_id], record
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
                 elif isinstance(record, Metadata | Attachment):
                     yield record
         except _TRUNCATED:
@@ -162,42 +189,50 @@ def read_run(path: str | Path) -> RunLog:
     path = Path(path)
     if not path.exists():
         raise LogError(f"{path}: no such file")
-    complete = True
-    try:
-        records = list(_records(path))
-    except _TRUNCATED:
-        complete = False
-        records = list(_stream_records(path))
+    complete = has_summary(path)
     truths: dict[int, Truth] = {}
     counts: dict[str, int] = {}
-    run: dict[str, str] = {}
-    processes: dict[str, dict[str, Any]] = {}
-    scenario_text = None
-    stats = None
-    invalid = 0
-    for record in records:
-        if isinstance(record, Metadata):
-            if record.name == RUN_METADATA:
-                run = dict(record.metadata)
-            elif record.name == PROCESS_METADATA:
-                processes = {name: json.loads(text) for name, text in record.metadata.items()}
-        elif isinstance(record, Attachment):
-            if record.name == SCENARIO_ATTACHMENT:
-                scenario_text = record.data.decode("utf-8", errors="replace")
-        else:
-            channel, message = record
-            counts[channel.topic] = counts.get(channel.topic, 0) + 1
-            if channel.topic.endswith("/world/truth"):
+    log = RunLog(path, [], {}, {}, None, counts, complete)
+    observed: dict[str, dict[int, int]] = {}
+    commanded: dict[str, dict[int, int]] = {}
+    for record in records(path, complete):
+        if type(record) is tuple:
+            channel, message = record[1], record[2]
+            topic = channel.topic
+            counts[topic] = counts.get(topic, 0) + 1
+            kind = topic.rsplit("/", 1)[-1]
+            if kind == "obs":
+                observed.setdefault(topic.rsplit("/", 2)[-2], {})[message.publish_time] = message.log_time
+            elif kind == "cmd":
+                commanded.setdefault(topic.rsplit("/", 2)[-2], {})[message.publish_time] = message.log_time
+            elif kind == "truth":
                 try:
                     truth = decode_truth(message.data)
                 except ValueError:
-                    invalid += 1
+                    log.invalid += 1
                     continue
                 truths.setdefault(truth.tick, truth)
-            elif channel.topic.endswith("/world/stats"):
-                stats = _plain_map(message.data)
-    ordered = [truths[k] for k in sorted(truths)]
-    return RunLog(path, ordered, run, processes, scenario_text, counts, complete, invalid, stats)
+            elif "/event/" in topic:
+                try:
+                    log.events.append(decode_event(message.data))
+                except ValueError:
+                    log.invalid += 1
+            elif kind == "stats" and topic.endswith("/world/stats"):
+                log.stats = _plain_map(message.data)
+        elif isinstance(record, Metadata):
+            if record.name == RUN_METADATA:
+                log.run = dict(record.metadata)
+            elif record.name == PROCESS_METADATA:
+                log.processes = {name: json.loads(text) for name, text in record.metadata.items()}
+        elif isinstance(record, Attachment) and record.name == SCENARIO_ATTACHMENT:
+            log.scenario_text = record.data.decode("utf-8", errors="replace")
+    log.truths = [truths[k] for k in sorted(truths)]
+    for rid, obs_times in observed.items():
+        cmd_times = commanded.get(rid, {})
+        log.latencies[rid] = [(cmd_times[t] - lt) / 1e9 for t, lt in obs_times.items() if t in cmd_times]
+        log.unanswered[rid] = sum(1 for t in obs_times if t not in cmd_times)
+    log.bytes_read = path.stat().st_size
+    return log
 
 
 def _plain_map(data: bytes) -> dict[str, Any] | None:
@@ -206,3 +241,48 @@ def _plain_map(data: bytes) -> dict[str, Any] | None:
     except Exception:  # not msgpack: not the world's sample
         return None
     return doc if isinstance(doc, dict) else None
+
+
+def repair(source: str | Path, target: str | Path) -> tuple[int, bool]:
+    """Copy every readable record of `source` into a finished MCAP file `target`.
+
+    Returns the number of messages copied and whether `source` was already complete.
+    """
+    source, target = Path(source), Path(target)
+    if not source.exists():
+        raise LogError(f"{source}: no such file")
+    if source.resolve() == target.resolve():
+        raise LogError(f"{target}: must differ from the file being repaired")
+    complete = has_summary(source)
+    copied = 0
+    with open(target, "wb") as stream:
+        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library=LIBRARY)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for record in records(source, complete):
+            if type(record) is tuple:
+                schema, channel, message = record
+                if channel.id not in channels:
+                    schema_id = 0
+                    if schema is not None:
+                        if schema.id not in schemas:
+                            schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                        schema_id = schemas[schema.id]
+                    channels[channel.id] = writer.register_channel(
+                        channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
+                    )
+                writer.add_message(
+                    channel_id=channels[channel.id],
+                    log_time=message.log_time,
+                    data=message.data,
+                    publish_time=message.publish_time,
+                    sequence=message.sequence,
+                )
+                copied += 1
+            elif isinstance(record, Metadata):
+                writer.add_metadata(record.name, dict(record.metadata))
+            elif isinstance(record, Attachment):
+                writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
+        writer.finish()
+    return copied, complete

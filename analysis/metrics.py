@@ -38,6 +38,14 @@ class Trajectory:
     def times(self) -> FloatArray:
         return self.ticks.astype(np.float64) * self.dt
 
+    def until(self, t: float) -> Trajectory:
+        """The first part of the run, up to time t."""
+        rows = self.times <= t + 1e-9
+        return Trajectory(
+            self.ids, self.dt, self.ticks[rows], self.poses[rows], self.modes[rows], self.reference[rows],
+            self.offsets, self.failed,
+        )  # fmt: skip
+
     @classmethod
     def from_truth(
         cls, truths: Sequence[Truth], dt: float, offsets: dict[str, tuple[float, float]], reference: str

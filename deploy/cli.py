@@ -91,6 +91,9 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
     import time
     from pathlib import Path
 
+    import msgpack
+
+    from analysis.foxglove import ViewerTap
     from analysis.log import RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
     from deploy.simulate import simulate
     from protocol.keys import FleetKeys
@@ -99,12 +102,20 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
     writer.attach(SCENARIO_ATTACHMENT, Path(path).read_bytes())
     metadata = run_metadata(path, list(args.set or ()), args.controller, fleet="default", clock="simulate")
     writer.metadata(RUN_METADATA, metadata)
+    tap = ViewerTap(writer, scenario.supervisor.D, scenario.supervisor.d)
+    keys = FleetKeys()
 
     def sink(key: str, data: bytes, t: float) -> None:
-        writer.write(key, data, time.time_ns(), round(t * 1e9))
+        now = time.time_ns()
+        writer.write(key, data, now, round(t * 1e9))
+        tap.feed(key, data, now)
 
     try:
-        return simulate(scenario, sink, FleetKeys())
+        result = simulate(scenario, sink, keys)
+        stats = {"version": 1, "type": "stats", "clock": "simulate", "ticks": scenario.run.ticks}
+        stats["wall_time"] = result.wall_time
+        writer.write(keys.stats, msgpack.packb(stats), time.time_ns(), round(scenario.run.duration * 1e9))
+        return result
     finally:
         writer.finish()
 
@@ -170,6 +181,147 @@ def _cmd_record(args: argparse.Namespace) -> int:
     return run_recorder(args)
 
 
+def _ms(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{seconds * 1e3:.2f} ms"
+
+
+def format_analysis(doc: dict[str, Any]) -> str:
+    lines = [
+        format_summary(doc),
+        "",
+        f"log {doc['log']['path']}: {doc['log']['messages']} messages, "
+        f"{'complete' if doc['log']['complete'] else 'UNFINISHED'}, {doc['log']['invalid']} invalid",
+    ]
+    lines += ["", f"{'channel':<44}{'messages':>10}"]
+    lines += [f"{topic:<44}{c['messages']:>10}" for topic, c in doc["channels"].items()]
+    if doc["links"]:
+        lines += ["", f"{'robot':<8}{'no cmd':>8}{'latency p50':>14}{'p99':>10}  (observation -> command, log times)"]
+        for rid, link in doc["links"].items():
+            p50, p99 = link["latency"]["p50"], link["latency"]["p99"]
+            lines.append(f"{rid:<8}{link['unanswered_observations']:>8}{_ms(p50):>14}{_ms(p99):>10}")
+    lines += ["", "mode timeline"]
+    for rid, spans in doc["modes"].items():
+        lines.append(f"  {rid:<6} " + ", ".join(f"{s['mode']} {s['from']:.2f}-{s['to']:.2f}" for s in spans))
+    lines += ["", f"events ({len(doc['events'])})"]
+    for e in doc["events"]:
+        a, b = e["pair"]
+        lines.append(
+            f"  t = {e['time']:8.2f} s  {e['kind']:<8}{a}-{b} at {e['distance']:.2f} m  "
+            f"({a}: {e['modes'][a]}, {b}: {e['modes'][b]})"
+        )
+    return "\n".join(lines)
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from analysis.report import analyze
+
+    doc = analyze(args.log, _window(args.window))
+    if doc["log"]["warning"]:
+        print(f"formation: warning: {doc['log']['warning']}", file=sys.stderr)
+    print(json.dumps(_jsonable(doc)) if args.json else format_analysis(doc))
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from analysis import plot
+    from analysis.log import read_run
+    from analysis.report import scenario_from_log, trajectory
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for path in [args.log, *args.more]:
+        log = read_run(path)
+        scenario = scenario_from_log(log)
+        runs.append((Path(path).stem, trajectory(log, scenario), scenario))
+    name, traj, scenario = runs[0]
+    D, d = scenario.supervisor.D, scenario.supervisor.d
+    if args.until is not None:
+        traj = traj.until(args.until)
+    written = [
+        plot.trajectories(traj, D, d, out, f"{scenario.name} ({name})"),
+        plot.errors([(n, t) for n, t, _ in runs], _window(args.window), out),
+        plot.distances(traj, D, d, out),
+        plot.modes(traj, out),
+    ]
+    if args.gif:
+        written.append(plot.animation(traj, D, out))
+    for path in written:
+        print(path)
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from analysis.report import compare
+
+    doc = compare(args.a, args.b, _window(args.window))
+    if args.json:
+        print(json.dumps(_jsonable(doc)))
+        return 0
+    a, b = doc["logs"]
+    print(f"A = {a}\nB = {b}\n")
+    print(
+        f"{'robot':<6}{'axis':<8}{'ideal':>9}{'mean A':>10}{'mean B':>10}{'|err| A/B':>11}"
+        f"{'amp A':>9}{'amp B':>9}{'amp A/B':>9}"
+    )
+    for r in doc["rows"]:
+        print(
+            f"{r['robot']:<6}{r['axis']:<8}{r['ideal']:>9.3f}{r['mean'][0]:>10.3f}{r['mean'][1]:>10.3f}"
+            f" {r['mean_error_ratio']:>10.3g}{r['amplitude'][0]:>9.3f}{r['amplitude'][1]:>9.3f}"
+            f" {r['amplitude_ratio']:>8.3g}"
+        )
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from analysis.verify import verify
+
+    verdict = verify(args.log, args.set or ())
+    checked = ", ".join(f"{rid} {n}" for rid, n in verdict.robots.items())
+    if verdict.divergence is not None:
+        print(f"verify: DIVERGED at {verdict.divergence}", file=sys.stderr)
+        return 1
+    if not any(verdict.robots.values()):
+        print("verify: nothing to check (no observations with commands in the log)", file=sys.stderr)
+        return 1
+    skipped = sum(verdict.missing.values())
+    print(f"verify: ok, every recorded command recomputed exactly (ticks checked: {checked}; {skipped} unanswered)")
+    return 0
+
+
+def _cmd_repair(args: argparse.Namespace) -> int:
+    from analysis.log import repair
+
+    copied, complete = repair(args.log, args.output)
+    state = "was already complete" if complete else "was unfinished"
+    print(f"repair: {args.log} {state}; wrote {copied} messages to {args.output}")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from analysis.export import export_foxglove
+
+    if not args.foxglove:
+        raise ScenarioError("export", "--foxglove", "is the only export format; pass it")
+    count = export_foxglove(args.log, args.output)
+    print(f"export: {args.output}: the log plus {count} viewer messages (foxglove.SceneUpdate, foxglove.Log)")
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from analysis.replay import replay
+
+    if not args.speed > 0:
+        raise ScenarioError("--speed", "X", f"must be > 0, got {args.speed:g}")
+    n = replay(Path(args.log), args.speed, args)
+    print(f"replay: published {n} samples")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -196,6 +348,51 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
     run.add_argument("--quiet", action="store_true", help="no live progress line")
     run.set_defaults(handler=_cmd_run)
+
+    ana = sub.add_parser("analyze", help="the summary document of a run from its log, plus channels, modes, events")
+    ana.add_argument("log", help="MCAP log of a run")
+    ana.add_argument("--json", action="store_true", help="print one JSON document")
+    ana.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
+    ana.set_defaults(handler=_cmd_analyze)
+
+    plo = sub.add_parser("plot", help="write the PNGs of a run (and overlay a second log)")
+    plo.add_argument("log", help="MCAP log of a run")
+    plo.add_argument("more", nargs="*", help="more logs to overlay on the error plot")
+    plo.add_argument("--out", required=True, metavar="DIR", help="directory for the PNGs")
+    plo.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="window of the error plot (s)")
+    plo.add_argument("--gif", action="store_true", help="also write formation.gif")
+    plo.add_argument("--until", type=float, metavar="T", help="draw paths, distances and modes up to T (s)")
+    plo.set_defaults(handler=_cmd_plot)
+
+    cmp_ = sub.add_parser("compare", help="Section 5.2's robustness comparison of two logs")
+    cmp_.add_argument("a")
+    cmp_.add_argument("b")
+    cmp_.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
+    cmp_.add_argument("--json", action="store_true")
+    cmp_.set_defaults(handler=_cmd_compare)
+
+    ver = sub.add_parser("verify", help="re-run every robot's controller on its recorded observations")
+    ver.add_argument("log")
+    ver.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key first")
+    ver.set_defaults(handler=_cmd_verify)
+
+    rep = sub.add_parser("repair", help="write a finished copy of an unfinished (crashed) log")
+    rep.add_argument("log")
+    rep.add_argument("-o", "--output", required=True, metavar="FIXED.mcap")
+    rep.set_defaults(handler=_cmd_repair)
+
+    exp = sub.add_parser("export", help="add viewer channels (foxglove.SceneUpdate, foxglove.Log) to a log")
+    exp.add_argument("log")
+    exp.add_argument("--foxglove", action="store_true", help="json channels for Foxglove and Lichtblick")
+    exp.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
+    exp.set_defaults(handler=_cmd_export)
+
+    rpl = sub.add_parser("replay", help="re-publish a log's samples on their keys, with their timing scaled")
+    rpl.add_argument("log")
+    rpl.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
+    rpl.add_argument("--warmup", type=float, default=0.5, help="seconds to let subscribers connect first")
+    add_zenoh_flags(rpl)
+    rpl.set_defaults(handler=_cmd_replay)
 
     for name, handler, text in (
         ("agent", _cmd_agent, "run one robot: observations in, command and broadcast out"),

@@ -18,10 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from analysis.log import RunLog, read_run
-from analysis.metrics import Trajectory
+from analysis.log import read_run
+from analysis.report import summary_from_log
 from deploy.scenario import Scenario
-from deploy.simulate import build_summary
 from protocol.transport import free_port
 
 STOP_TIMEOUT = 10.0
@@ -155,21 +154,6 @@ class Progress(threading.Thread):
     def close(self) -> None:
         self.stopping.set()
         self.join(3.0)
-
-
-def summary_from_log(scenario: Scenario, log: RunLog, window: tuple[float, float] | None = None) -> dict[str, Any]:
-    """The summary document of a run, computed from its recording alone (plus the scenario)."""
-    traj = Trajectory.from_truth(
-        log.truths, scenario.run.dt, {r.id: r.offset for r in scenario.followers}, scenario.leader.id
-    )
-    stats = log.stats or {}
-    doc = build_summary(scenario, traj, float(stats.get("wall_time", 0.0)), window)
-    if stats.get("clock") == "realtime":
-        latency = stats.get("latency") or {}
-        doc["latency"] = {"p50": latency.get("p50"), "p99": latency.get("p99")}
-        doc["missed_ticks"] = int(stats.get("missed_ticks", 0))
-        doc["late_commands"] = int(stats.get("late_commands", 0))
-    return doc
 
 
 def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tuple[int, dict[str, Any] | None]:

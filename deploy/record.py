@@ -19,7 +19,9 @@ from typing import Any
 import msgpack
 import zenoh
 
+from analysis.foxglove import ViewerTap
 from analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
+from deploy.scenario import load_scenario
 from protocol.transport import DEFAULT_ENDPOINT, LOOPBACK_ANY_PORT, ProcessInfo, fleet_keys, serve_info, zenoh_config
 from protocol.wire import decode_stamp
 
@@ -38,8 +40,11 @@ def run_recorder(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     writer = LogWriter(Path(args.out))
+    tap = None
     if args.scenario:
         writer.attach(SCENARIO_ATTACHMENT, Path(args.scenario).read_bytes())
+        scenario = load_scenario(args.scenario, args.set or (), args.controller)
+        tap = ViewerTap(writer, scenario.supervisor.D, scenario.supervisor.d)
     writer.metadata(
         RUN_METADATA,
         run_metadata(args.scenario or "", list(args.set or ()), args.controller, fleet=keys.fleet, clock=args.clock),
@@ -62,7 +67,7 @@ def run_recorder(args: argparse.Namespace) -> int:
                         break
                     time.sleep(IDLE_SLEEP)
                     continue
-                key = _write(writer, sample)
+                key = _write(writer, sample, tap)
                 if key == keys.roster:
                     roster = _roster(sample.payload.to_bytes())
                 elif key == end_key and ending_at is None:
@@ -70,7 +75,7 @@ def run_recorder(args: argparse.Namespace) -> int:
             token.undeclare()
             info.undeclare()
             while (sample := sub.try_recv()) is not None:  # what arrived before we stopped listening
-                _write(writer, sample)
+                _write(writer, sample, tap)
             sub.undeclare()
     finally:
         writer.metadata(PROCESS_METADATA, {name: json.dumps(entry) for name, entry in roster.items()})
@@ -78,12 +83,15 @@ def run_recorder(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write(writer: LogWriter, sample: Any) -> str:
+def _write(writer: LogWriter, sample: Any, tap: ViewerTap | None) -> str:
     log_time = time.time_ns()
     key = str(sample.key_expr)
     attachment = sample.attachment
     sim = decode_stamp(attachment.to_bytes()) if attachment is not None else None
-    writer.write(key, sample.payload.to_bytes(), log_time, sim if sim is not None else log_time)
+    payload = sample.payload.to_bytes()
+    writer.write(key, payload, log_time, sim if sim is not None else log_time)
+    if tap is not None:
+        tap.feed(key, payload, log_time)
     writer.maybe_flush()
     return key
 

@@ -1,0 +1,191 @@
+"""`formation analyze`: the summary document of a run from its log alone, plus what only a log can tell.
+
+The metric fields are those of `formation simulate` (the same `summarize`, on the logged ground truth);
+to them it adds channel statistics, each robot's mode timeline and the contact and unsafe events.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analysis.log import RunLog, read_run
+from analysis.metrics import MetricParams, Trajectory, pair_distances
+from protocol.errors import FormationError, ScenarioError
+
+
+class IncompleteLogError(FormationError, ValueError):
+    """A log without what a tool needs (no ground truth, no scenario)."""
+
+
+def scenario_from_log(log: RunLog, extra_overrides: tuple[str, ...] | list[str] = ()) -> Any:
+    """The scenario of a run, rebuilt from the scenario text and settings the log carries."""
+    from deploy.scenario import scenario_from_text
+
+    if log.scenario_text is None:
+        raise IncompleteLogError(f"{log.path}: the log carries no scenario (attachment scenario.toml)")
+    source = log.run.get("scenario_source") or str(log.path)
+    overrides = [*json.loads(log.run.get("overrides", "[]")), *extra_overrides]
+    controller = log.run.get("controller") or None
+    try:
+        return scenario_from_text(log.scenario_text, source, Path(source).stem, overrides, controller)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{log.path} (scenario {source})", exc.key, exc.problem) from None
+
+
+def trajectory(log: RunLog, scenario: Any) -> Trajectory:
+    if not log.truths:
+        raise IncompleteLogError(f"{log.path}: no ground-truth samples (world/truth)")
+    offsets = {r.id: r.offset for r in scenario.followers}
+    return Trajectory.from_truth(log.truths, scenario.run.dt, offsets, scenario.leader.id)
+
+
+def mode_timeline(traj: Trajectory) -> dict[str, list[dict[str, Any]]]:
+    """Per robot, the runs of equal mode: [{mode, from, to}] with times in seconds (to = end of last tick)."""
+    from protocol.messages import MODES
+
+    times = traj.times
+    end = float(times[-1] + traj.dt)
+    out: dict[str, list[dict[str, Any]]] = {}
+    for k, rid in enumerate(traj.ids):
+        codes = traj.modes[:, k]
+        starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
+        bounds = [*(float(times[i]) for i in starts), end]
+        out[rid] = [
+            {"mode": MODES[int(codes[i])], "from": bounds[n], "to": bounds[n + 1]} for n, i in enumerate(starts)
+        ]
+    return out
+
+
+def proximity_entries(traj: Trajectory, params: MetricParams) -> list[dict[str, Any]]:
+    """Each time a pair came within 2(D + d) (unsafe) or 2D (contact), with both robots' modes then."""
+    from protocol.messages import MODES
+
+    dist, pairs = pair_distances(traj.poses)
+    events = []
+    for level, inside in (("contact", dist < params.contact_distance), ("unsafe", dist < params.unsafe_distance)):
+        entered = np.argwhere(np.vstack([inside[:1], inside[1:] & ~inside[:-1]]))
+        for tick, p in entered:
+            i, j = pairs[p]
+            a, b = traj.ids[i], traj.ids[j]
+            events.append(
+                {
+                    "time": float(traj.times[tick]),
+                    "kind": level,
+                    "pair": [a, b],
+                    "distance": float(dist[tick, p]),
+                    "modes": {a: MODES[int(traj.modes[tick, i])], b: MODES[int(traj.modes[tick, j])]},
+                }
+            )
+    return sorted(events, key=lambda e: (e["time"], e["kind"]))
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None}
+    arr = np.asarray(values)
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+
+
+def summary_from_log(scenario: Any, log: RunLog, window: tuple[float, float] | None = None) -> dict[str, Any]:
+    """The summary document of `formation simulate`, computed from a recording (plus the scenario); realtime
+    runs add the world's latency and missed-tick counts."""
+    from deploy.simulate import build_summary
+
+    stats = log.stats or {}
+    doc = build_summary(scenario, trajectory(log, scenario), float(stats.get("wall_time", 0.0)), window)
+    if stats.get("clock") == "realtime":
+        latency = stats.get("latency") or {}
+        doc["latency"] = {"p50": latency.get("p50"), "p99": latency.get("p99")}
+        doc["missed_ticks"] = int(stats.get("missed_ticks", 0))
+        doc["late_commands"] = int(stats.get("late_commands", 0))
+    return doc
+
+
+def analyze(path: str | Path, window: tuple[float, float] | None = None) -> dict[str, Any]:
+    """The analysis document of a log (README, "formation analyze")."""
+    log = read_run(path)
+    scenario = scenario_from_log(log)
+    doc = summary_from_log(scenario, log, window)
+    traj = trajectory(log, scenario)
+    ticks = [g.tick for g in log.truths]
+    doc["log"] = {
+        "path": str(log.path),
+        "complete": log.complete,
+        "clock": log.run.get("clock", ""),
+        "messages": sum(log.counts.values()),
+        "invalid": log.invalid,
+        "truth_ticks_missing": int(ticks[-1] + 1 - len(ticks)),
+        "warning": None
+        if log.complete
+        else f"unfinished log: read up to its last complete chunk, {len(ticks)} of {scenario.run.ticks} ticks",
+    }
+    doc["channels"] = {topic: {"messages": n} for topic, n in sorted(log.counts.items(), key=lambda item: item[0])}
+    doc["links"] = {
+        rid: {"unanswered_observations": log.unanswered.get(rid, 0), "latency": _percentiles(log.latencies[rid])}
+        for rid in sorted(log.latencies)
+    }
+    doc["modes"] = mode_timeline(traj)
+    doc["events"] = proximity_entries(traj, scenario.metric_params)
+    return doc
+
+
+AXES = ("dx", "dy", "dtheta")
+
+
+def steady_state(traj: Trajectory, window: tuple[float, float] | None) -> dict[str, dict[str, dict[str, float]]]:
+    """Per follower and axis: mean and peak-to-peak amplitude in the window, and the ideal value (the slot
+    offset turned by the reference heading, averaged over the window): Section 5.2's quantities."""
+    from analysis.metrics import slot_errors
+
+    t = traj.times
+    lo, hi = window if window is not None else (float(t[-1] + traj.dt) / 2.0, float(t[-1] + traj.dt))
+    sel = (t >= lo - 1e-9) & (t <= hi + 1e-9) & (traj.reference != -1)
+    ref_theta = traj.poses[np.arange(len(t)), traj.reference, 2][sel]
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for rid, (r, l) in traj.offsets.items():
+        delta, _ = slot_errors(traj, rid)
+        c, s = np.cos(ref_theta), np.sin(ref_theta)
+        ideal = {"dx": float(np.mean(l * c - r * s)), "dy": float(np.mean(r * c + l * s)), "dtheta": 0.0}
+        out[rid] = {}
+        for a, axis in enumerate(AXES):
+            values = delta[sel, a]
+            out[rid][axis] = {
+                "mean": float(values.mean()) if values.size else float("nan"),
+                "amplitude": float(values.max() - values.min()) if values.size else float("nan"),
+                "ideal": ideal[axis],
+            }
+    return out
+
+
+def compare(a: str | Path, b: str | Path, window: tuple[float, float] | None = None) -> dict[str, Any]:
+    """Section 5.2 for two logs: per follower and axis, both means against the ideal and both amplitudes."""
+    runs = []
+    for path in (a, b):
+        log = read_run(path)
+        scenario = scenario_from_log(log)
+        runs.append((scenario, steady_state(trajectory(log, scenario), window)))
+    rows = []
+    for rid in runs[0][1]:
+        if rid not in runs[1][1]:
+            continue
+        for axis in AXES:
+            x, y = runs[0][1][rid][axis], runs[1][1][rid][axis]
+            err_a, err_b = abs(x["mean"] - x["ideal"]), abs(y["mean"] - y["ideal"])
+            rows.append(
+                {
+                    "robot": rid,
+                    "axis": axis,
+                    "ideal": x["ideal"],
+                    "mean": [x["mean"], y["mean"]],
+                    "mean_error": [err_a, err_b],
+                    "amplitude": [x["amplitude"], y["amplitude"]],
+                    "amplitude_ratio": x["amplitude"] / y["amplitude"] if y["amplitude"] else float("inf"),
+                    "mean_error_ratio": err_a / err_b if err_b else float("inf"),
+                }
+            )
+    labels = [f"{Path(p).name} ({runs[i][0].followers[0].controller})" for i, p in enumerate((a, b))]
+    return {"logs": labels, "window": list(window) if window else None, "rows": rows}

@@ -183,6 +183,8 @@ class SceneBuilder:
             body = {
                 "pose": _pose(x, y, th),
                 "size": {"x": 2 * self.D, "y": 2 * self.D, "z": 0.5},
+                "bottom_scale": 1.0,
+                "top_scale": 1.0,
                 "color": _colour(rgb),
             }
             r = self.D + self.d

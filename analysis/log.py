@@ -8,6 +8,7 @@ part (pid and host per robot) are metadata records.
 
 from __future__ import annotations
 
+import gc
 import json
 import struct
 import time
@@ -186,6 +187,17 @@ def records(path: Path, complete: bool) -> Iterator[Record]:
 
 def read_run(path: str | Path) -> RunLog:
     """Read a run log. An unfinished log (its recorder was killed) is read up to its last complete chunk."""
+    # Reading builds millions of acyclic objects; the cyclic collector would rescan them over and over.
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _read_run(Path(path))
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _read_run(path: Path) -> RunLog:
     path = Path(path)
     if not path.exists():
         raise LogError(f"{path}: no such file")
@@ -195,16 +207,17 @@ def read_run(path: str | Path) -> RunLog:
     log = RunLog(path, [], {}, {}, None, counts, complete)
     observed: dict[str, dict[int, int]] = {}
     commanded: dict[str, dict[int, int]] = {}
+    roles: dict[int, tuple[str, str, dict[int, int] | None]] = {}
     for record in records(path, complete):
         if type(record) is tuple:
             channel, message = record[1], record[2]
-            topic = channel.topic
+            role = roles.get(channel.id)
+            if role is None:
+                role = roles[channel.id] = _role(channel.topic, observed, commanded)
+            topic, kind, times = role
             counts[topic] = counts.get(topic, 0) + 1
-            kind = topic.rsplit("/", 1)[-1]
-            if kind == "obs":
-                observed.setdefault(topic.rsplit("/", 2)[-2], {})[message.publish_time] = message.log_time
-            elif kind == "cmd":
-                commanded.setdefault(topic.rsplit("/", 2)[-2], {})[message.publish_time] = message.log_time
+            if times is not None:
+                times[message.publish_time] = message.log_time
             elif kind == "truth":
                 try:
                     truth = decode_truth(message.data)
@@ -212,12 +225,12 @@ def read_run(path: str | Path) -> RunLog:
                     log.invalid += 1
                     continue
                 truths.setdefault(truth.tick, truth)
-            elif "/event/" in topic:
+            elif kind == "event":
                 try:
                     log.events.append(decode_event(message.data))
                 except ValueError:
                     log.invalid += 1
-            elif kind == "stats" and topic.endswith("/world/stats"):
+            elif kind == "stats":
                 log.stats = _plain_map(message.data)
         elif isinstance(record, Metadata):
             if record.name == RUN_METADATA:
@@ -233,6 +246,21 @@ def read_run(path: str | Path) -> RunLog:
         log.unanswered[rid] = sum(1 for t in obs_times if t not in cmd_times)
     log.bytes_read = path.stat().st_size
     return log
+
+
+def _role(
+    topic: str, observed: dict[str, dict[int, int]], commanded: dict[str, dict[int, int]]
+) -> tuple[str, str, dict[int, int] | None]:
+    """What a channel carries, worked out once per channel: (topic, kind, the timing table it feeds)."""
+    parts = topic.split("/")
+    if len(parts) == 5 and parts[0] == "formation" and parts[4] in ("obs", "cmd"):
+        table = observed if parts[4] == "obs" else commanded
+        return topic, parts[4], table.setdefault(parts[3], {})
+    if len(parts) >= 4 and parts[0] == "formation" and parts[2] == "event":
+        return topic, "event", None
+    if len(parts) == 4 and parts[0] == "formation" and parts[2] == "world" and parts[3] in ("truth", "stats"):
+        return topic, parts[3], None
+    return topic, "", None
 
 
 def _plain_map(data: bytes) -> dict[str, Any] | None:

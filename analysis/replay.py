@@ -43,7 +43,10 @@ def replay(path: Path, speed: float, args: argparse.Namespace) -> int:
                     time.sleep(delay)
                 pub = publishers.get(topic)
                 if pub is None:
-                    pub = publishers[topic] = session.declare_publisher(topic)
+                    # Blocking, so that a fast replay is slowed by its slowest subscriber instead of dropping.
+                    pub = publishers[topic] = session.declare_publisher(
+                        topic, congestion_control=zenoh.CongestionControl.BLOCK
+                    )
                 pub.put(data, attachment=encode_stamp(publish_time / 1e9))  # type: ignore[attr-defined]
                 published += 1
                 progress.advance()

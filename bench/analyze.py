@@ -4,13 +4,15 @@
 
 Writes (once) the swarm30 scenario's log with `formation simulate --out` (30 robots, 91 samples a tick),
 then times in the same run: the mcap library iterating every message of the file (the ceiling: no
-decoding, no work), and `analysis.report.analyze` producing the full document. Reports both rates and
+decoding, no work, garbage collector off as in analyze), and `analysis.report.analyze` producing the full
+document. Reports both rates and
 their ratio (target >= 0.8).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import subprocess
 import sys
 import tempfile
@@ -21,17 +23,22 @@ from mcap.reader import make_reader
 
 
 def mcap_alone(path: Path) -> int:
+    """Iterate every message with the garbage collector off, as analyze reads (the fastest the library goes)."""
     n = 0
-    with open(path, "rb") as f:
-        for _ in make_reader(f).iter_messages(log_time_order=False):
-            n += 1
+    gc.disable()
+    try:
+        with open(path, "rb") as f:
+            for _ in make_reader(f).iter_messages(log_time_order=False):
+                n += 1
+    finally:
+        gc.enable()
     return n
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--duration", type=float, default=120.0, help="simulated seconds of swarm30 to log")
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--log", help="use this log instead of writing one")
     args = parser.parse_args()
     from analysis.report import analyze
@@ -59,7 +66,11 @@ def main() -> int:
     print(f"log: {n:,} messages, {doc['ticks']} ticks, {len(doc['robots'])} robots")
     print(f"mcap iteration alone: {max(ceilings):,.0f} messages/s (best of {args.repeat})")
     print(f"formation analyze:    {max(rates):,.0f} messages/s (best of {args.repeat})")
-    print(f"ratio {max(rates) / max(ceilings):.2f} (target >= 0.8)")
+    paired = sorted(r / c for r, c in zip(rates, ceilings, strict=True))
+    print(
+        f"ratio of the bests {max(rates) / max(ceilings):.2f}; median of the {args.repeat} back-to-back pairs "
+        f"{paired[len(paired) // 2]:.2f} (target >= 0.8); this machine's run-to-run spread is large"
+    )
     return 0
 
 

@@ -164,6 +164,8 @@ def _column(doc: dict[str, Any], key: str, n: int) -> list[float]:
     values = doc.get(key)
     if not isinstance(values, list) or len(values) != n:
         raise DecodeError(f"{key}: must be an array of {n} numbers")
+    if all(type(v) is float and -MAX_COORD <= v <= MAX_COORD for v in values):  # NaN fails the comparison
+        return values
     return [_number({key: v}, key, f"{key}[{i}].") for i, v in enumerate(values)]
 
 

@@ -30,8 +30,9 @@ def scenario_from_log(log: RunLog, extra_overrides: tuple[str, ...] | list[str] 
     source = log.run.get("scenario_source") or str(log.path)
     overrides = [*json.loads(log.run.get("overrides", "[]")), *extra_overrides]
     controller = log.run.get("controller") or None
+    faults = json.loads(log.run.get("faults", "[]"))
     try:
-        return scenario_from_text(log.scenario_text, source, Path(source).stem, overrides, controller)
+        return scenario_from_text(log.scenario_text, source, Path(source).stem, overrides, controller, faults)
     except ScenarioError as exc:
         raise ScenarioError(f"{log.path} (scenario {source})", exc.key, exc.problem) from None
 

@@ -81,7 +81,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     window = _window(args.window)
     path = _scenario_path(args)
-    scenario = load_scenario(path, args.set or (), args.controller)
+    scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
     _print_summary(result.summary(window), args.json)
     return 0
@@ -100,7 +100,14 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
 
     writer = LogWriter(Path(args.out))
     writer.attach(SCENARIO_ATTACHMENT, Path(path).read_bytes())
-    metadata = run_metadata(path, list(args.set or ()), args.controller, fleet="default", clock="simulate")
+    metadata = run_metadata(
+        path,
+        list(args.set or ()),
+        args.controller,
+        fleet="default",
+        clock="simulate",
+        faults=json.dumps(args.fault or []),
+    )
     writer.metadata(RUN_METADATA, metadata)
     tap = ViewerTap(writer, scenario.supervisor.D, scenario.supervisor.d)
     keys = FleetKeys()
@@ -128,12 +135,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     window = _window(args.window)
     path = _scenario_path(args)
-    scenario = load_scenario(path, args.set or (), args.controller)
+    scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     out = Path(args.out) if args.out else default_log_path()
     launch = Launch(
         scenario,
         path,
         list(args.set or ()),
+        list(args.fault or ()),
         args.controller,
         args.clock,
         out,
@@ -158,7 +166,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     from agents.node import run_agent
     from deploy.scenario import load_scenario
 
-    scenario = load_scenario(args.scenario, args.set or (), args.controller)
+    scenario = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
     scenario.robot(args.id)
     return run_agent(scenario, args.id, args)
 
@@ -167,7 +175,7 @@ def _cmd_world(args: argparse.Namespace) -> int:
     from deploy.scenario import load_scenario
     from world.node import run_world
 
-    scenario = load_scenario(args.scenario, args.set or (), args.controller)
+    scenario = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
     return run_world(scenario, args)
 
 
@@ -177,7 +185,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
     if args.scenario is not None:
         from deploy.scenario import load_scenario
 
-        load_scenario(args.scenario, args.set or (), args.controller)
+        load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
     return run_recorder(args)
 
 
@@ -332,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
     sim.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
     sim.add_argument("--out", metavar="FILE.mcap", help="also write the run's messages to an MCAP log")
+    sim.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a channel fault")
     sim.set_defaults(handler=_cmd_simulate)
 
     from protocol.transport import add_zenoh_flags
@@ -347,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
     run.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
     run.add_argument("--quiet", action="store_true", help="no live progress line")
+    run.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a fault (repeatable)")
     run.set_defaults(handler=_cmd_run)
 
     ana = sub.add_parser("analyze", help="the summary document of a run from its log, plus channels, modes, events")
@@ -420,6 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="lockstep")
         p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
         p.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
+        p.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a fault")
         add_zenoh_flags(p)
         p.set_defaults(handler=handler)
     return parser

@@ -36,6 +36,7 @@ class Launch:
     scenario: Scenario
     scenario_path: str
     overrides: Sequence[str]
+    fault_specs: Sequence[str]
     controller: str | None
     clock: str
     out: Path
@@ -55,6 +56,8 @@ class Launch:
             args += ["--set", item]
         if self.controller:
             args += ["--controller", self.controller]
+        for spec in self.fault_specs:
+            args += ["--fault", spec]
         return args
 
     def _spawn(self, name: str, argv: list[str]) -> None:

@@ -43,11 +43,18 @@ def run_recorder(args: argparse.Namespace) -> int:
     tap = None
     if args.scenario:
         writer.attach(SCENARIO_ATTACHMENT, Path(args.scenario).read_bytes())
-        scenario = load_scenario(args.scenario, args.set or (), args.controller)
+        scenario = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
         tap = ViewerTap(writer, scenario.supervisor.D, scenario.supervisor.d)
     writer.metadata(
         RUN_METADATA,
-        run_metadata(args.scenario or "", list(args.set or ()), args.controller, fleet=keys.fleet, clock=args.clock),
+        run_metadata(
+            args.scenario or "",
+            list(args.set or ()),
+            args.controller,
+            fleet=keys.fleet,
+            clock=args.clock,
+            faults=json.dumps(args.fault or []),
+        ),
     )
     roster: dict[str, Any] = {}
     end_key = keys.event("end")

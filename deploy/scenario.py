@@ -21,6 +21,7 @@ from agents.laws import FlGains, LLGains, OrientationGains, VssGains
 from agents.supervisor import SupervisorParams
 from analysis.metrics import MetricParams
 from protocol.errors import ScenarioError
+from world.faults import KIND_KEYS, KINDS, NEEDS_ROBOT, Fault
 from world.model import ChannelParams, Perturbation, WorldParams
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
@@ -74,6 +75,12 @@ class Scenario:
     channel: ChannelParams
     robots: tuple[RobotSpec, ...]
     document: dict[str, Any]
+    faults: tuple[Fault, ...] = ()
+
+    @property
+    def process_faults(self) -> tuple[Fault, ...]:
+        """The faults the launcher carries out on the processes (crash, freeze, restart, ...)."""
+        return tuple(f for f in self.faults if not f.is_channel)
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -159,7 +166,9 @@ def apply_override(doc: dict[str, Any], source: str, assignment: str) -> None:
     node[parts[-1]] = parse_value(text.strip())
 
 
-def load_scenario(path: str | Path, overrides: Sequence[str] = (), controller: str | None = None) -> Scenario:
+def load_scenario(
+    path: str | Path, overrides: Sequence[str] = (), controller: str | None = None, faults: Sequence[str] = ()
+) -> Scenario:
     """Read, override and validate a scenario file. Raises ScenarioError with file, key and problem."""
     source = str(path)
     try:
@@ -168,11 +177,16 @@ def load_scenario(path: str | Path, overrides: Sequence[str] = (), controller: s
         raise ScenarioError(source, "<file>", "no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(source, "<file>", f"cannot read: {exc}") from None
-    return scenario_from_text(text, source, Path(path).stem, overrides, controller)
+    return scenario_from_text(text, source, Path(path).stem, overrides, controller, faults)
 
 
 def scenario_from_text(
-    text: str, source: str, name: str, overrides: Sequence[str] = (), controller: str | None = None
+    text: str,
+    source: str,
+    name: str,
+    overrides: Sequence[str] = (),
+    controller: str | None = None,
+    faults: Sequence[str] = (),
 ) -> Scenario:
     """Parse, override and validate scenario TOML text (a file's, or the copy attached to a log)."""
     try:
@@ -181,6 +195,10 @@ def scenario_from_text(
         raise ScenarioError(source, "<toml>", f"invalid TOML: {exc}") from None
     for assignment in overrides:
         apply_override(doc, source, assignment)
+    if faults:
+        if not isinstance(doc.setdefault("faults", []), list):
+            raise ScenarioError(source, "faults", "must be an array of tables")
+        doc["faults"].extend(fault_table(spec) for spec in faults)
     if controller is not None:
         if controller not in CONTROLLERS:
             raise ScenarioError(source, "--controller", f"must be one of {', '.join(CONTROLLERS)}")
@@ -430,9 +448,11 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         )
         t.finish()
     chan.finish()
-    top.finish()
 
-    channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations), delay, loss)
+    faults = _faults(top, source, ids)
+    top.finish()
+    channel_faults = tuple(f for f in faults if f.is_channel)
+    channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations), delay, loss, channel_faults)
     return Scenario(
         name=name,
         source=source,
@@ -448,7 +468,83 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         channel=channel,
         robots=robots,
         document=copy.deepcopy(doc),
+        faults=faults,
     )
+
+
+def fault_table(spec: str, source: str = "--fault") -> dict[str, Any]:
+    """`KIND key=value ...` (the --fault syntax) as the [[faults]] table it stands for."""
+    words = spec.split()
+    if not words:
+        raise ScenarioError(source, "kind", "empty fault; expected 'KIND key=value ...'")
+    table: dict[str, Any] = {"kind": words[0]}
+    for word in words[1:]:
+        key, sep, value = word.partition("=")
+        if not sep or not key:
+            raise ScenarioError(source, f"{words[0]}.{word}", "expected key=value")
+        table[key] = parse_value(value)
+    return table
+
+
+def _faults(top: _Table, source: str, ids: set[str]) -> tuple[Fault, ...]:
+    raw = top.raw("faults", [])
+    if not isinstance(raw, list):
+        raise top.fail("faults", f"must be an array of tables, got {_kind(raw)}")
+    faults = []
+    for index, entry in enumerate(raw):
+        t = _Table(source, f"faults[{index}]", entry)
+        kind = t.string("kind", choices=KINDS)
+        at = t.number("at", 0.0, low=0.0)
+        until = t.number("until", math.inf, low=0.0, finite=False)
+        if until <= at:
+            raise t.fail("until", f"must be later than at ({at:g}), got {until:g}")
+        robot = t.string("robot", "")
+        if robot and robot not in ids:
+            raise t.fail("robot", f"no robot with id {robot!r}")
+        if kind in NEEDS_ROBOT and not robot:
+            raise t.fail("robot", f"a {kind} fault needs the robot it acts on")
+        link = None
+        if t.has("link"):
+            text = t.string("link")
+            ends = tuple(e for e in ids if text.startswith(e + "-") and text[len(e) + 1 :] in ids)
+            if len(ends) != 1:
+                raise t.fail("link", f"must be 'A-B' with two robot ids, got {text!r}")
+            link = (ends[0], text[len(ends[0]) + 1 :])
+        values: dict[str, Any] = {}
+        allowed = KIND_KEYS[kind]
+        for key in t.data:
+            if key not in ("kind", "at", "until", "robot", "link") and key not in allowed:
+                raise t.fail(key, f"is not a key of a {kind} fault (its keys: {', '.join(allowed) or 'none'})")
+        if "p" in allowed:
+            values["p"] = t.number("p", low=0.0, high=1.0)
+        if kind == "latency":
+            values["delay"] = t.number("delay", 0.0, low=0.0)
+            values["jitter"] = t.number("jitter", 0.0, low=0.0)
+        if kind == "range":
+            values["range"] = t.number("range", low=0.0)
+        if kind == "noise":
+            sigma = t.raw("sigma", required=True)
+            if isinstance(sigma, str):
+                t.data["sigma"] = sigma = [parse_value(v) for v in sigma.split(",")]
+            if isinstance(sigma, int | float) and not isinstance(sigma, bool):
+                t.data["sigma"] = [sigma, sigma, 0.0]
+            values["sigma"] = _triple(t.vector("sigma", 3, low=0.0))
+        if kind == "partition":
+            groups = t.raw("groups", required=True)
+            if isinstance(groups, str):
+                groups = [g.split(",") for g in groups.split("|")]
+            if not isinstance(groups, list) or not all(isinstance(g, list) for g in groups):
+                raise t.fail("groups", "must be an array of arrays of robot ids (or 'A,B|C' on the command line)")
+            for group in groups:
+                for rid in group:
+                    if rid not in ids:
+                        raise t.fail("groups", f"no robot with id {rid!r}")
+            values["groups"] = tuple(tuple(g) for g in groups)
+        if kind == "freeze":
+            values["hold"] = t.number("for", low=0.0, strict_low=True)
+        t.finish()
+        faults.append(Fault(kind, at, until, robot, link, **values))
+    return tuple(faults)
 
 
 def _robots(top: _Table, source: str) -> tuple[RobotSpec, ...]:

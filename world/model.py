@@ -18,6 +18,7 @@ import numpy as np
 
 from protocol.messages import Broadcast, Event, Observation
 from protocol.unicycle import arc_step, wrap_angle
+from world.faults import REORDER_MAX_TICKS, Fault
 
 Pose = tuple[float, float, float]
 Triple = tuple[float, float, float]
@@ -47,6 +48,11 @@ class ChannelParams:
     perturbations: tuple[Perturbation, ...] = ()
     delay: float = 0.0
     loss: float = 0.0
+    faults: tuple[Fault, ...] = ()
+    """Channel faults of the fault plan (world/faults.py); process faults are the launcher's."""
+
+    def active_faults(self, t: float) -> list[Fault]:
+        return [f for f in self.faults if f.active(t)] if self.faults else []
 
     def lag_ticks(self, dt: float) -> int:
         """Ticks between a broadcast and its delivery: one for the exchange itself plus the delay."""
@@ -101,18 +107,55 @@ def transmit(
     broadcasts: Mapping[str, Broadcast],
     rng: np.random.Generator,
 ) -> dict[int, tuple[tuple[Broadcast, ...], ...]]:
-    """Put the broadcasts made at `tick` in flight to every other robot, each link losing it with p = loss."""
-    loss = params.channel.loss
-    due = tick + params.channel.lag_ticks(params.dt)
+    """Put the broadcasts made at `tick` in flight to every other robot.
+
+    Each link loses a broadcast with p = loss; the active channel faults then drop, delay, duplicate or
+    hold back what crosses their links (random draws only while a fault is active, so a plan without
+    faults leaves the run exactly as it was).
+    """
+    channel = params.channel
+    dt = params.dt
+    due = tick + channel.lag_ticks(dt)
+    faults = channel.active_faults(tick * dt)
     outgoing = [broadcasts[rid] for rid in params.ids if rid in broadcasts]
-    earlier = pending.get(due)
-    rows = []
+    n = len(params.ids)
+    rows: dict[int, list[list[Broadcast]]] = {}
     for i, rid in enumerate(params.ids):
-        row = [b for b in outgoing if b.id != rid and not (loss > 0.0 and rng.random() < loss)]
-        rows.append((*earlier[i], *row) if earlier is not None else tuple(row))
+        for b in outgoing:
+            if b.id == rid or (channel.loss > 0.0 and rng.random() < channel.loss):
+                continue
+            if not faults:
+                rows.setdefault(due, [[] for _ in range(n)])[i].append(b)
+                continue
+            for arrival in _through_faults(faults, b.id, rid, due, dt, rng):
+                rows.setdefault(arrival, [[] for _ in range(n)])[i].append(b)
     out = dict(pending)
-    out[due] = tuple(rows)
+    for arrival, lists in rows.items():
+        earlier = out.get(arrival)
+        out[arrival] = tuple((*earlier[i], *lists[i]) if earlier is not None else tuple(lists[i]) for i in range(n))
+    if due not in out:
+        out[due] = tuple(() for _ in range(n))
     return out
+
+
+def _through_faults(
+    faults: list[Fault], sender: str, receiver: str, due: int, dt: float, rng: np.random.Generator
+) -> list[int]:
+    """The ticks at which one broadcast arrives over one link under the active faults (none if dropped)."""
+    arrivals = [due]
+    for f in faults:
+        if not f.on_link(sender, receiver):
+            continue
+        if f.kind == "partition" or (f.kind == "loss" and rng.random() < f.p):
+            return []
+        if f.kind == "latency":
+            extra = f.delay + (rng.uniform(-f.jitter, f.jitter) if f.jitter > 0.0 else 0.0)
+            arrivals = [a + max(0, round(extra / dt)) for a in arrivals]
+        elif f.kind == "reorder" and rng.random() < f.p:
+            arrivals = [a + int(rng.integers(1, REORDER_MAX_TICKS + 1)) for a in arrivals]
+        elif f.kind == "duplicate" and rng.random() < f.p:
+            arrivals = [*arrivals, arrivals[-1] + 1]
+    return arrivals
 
 
 def _noisy(pose: Pose, sigma: Triple, rng: np.random.Generator) -> Pose:
@@ -137,20 +180,29 @@ def observe(
         for i, row in enumerate(rows):
             arriving[i].extend(row)
     perturbed = {p.robot: p for p in channel.perturbations}
-    limited = math.isfinite(channel.range)
-    index = {rid: j for j, rid in enumerate(ids)} if limited else {}
+    faults = channel.active_faults(t)
+    ranges = [f for f in faults if f.kind == "range"]
+    bursts = [f for f in faults if f.kind == "noise"]
+    limited = math.isfinite(channel.range) or bool(ranges)
+    index = {rid: j for j, rid in enumerate(ids)}
     noisy_own, noisy_neighbour = channel.noisy_own, channel.noisy_neighbour
     observations = {}
     for i, rid in enumerate(ids):
         own = state.poses[i]
         if noisy_own:
             own = _noisy(own, channel.own_sigma, rng)
+        for f in bursts:
+            if not f.robot or f.robot == rid:
+                own = _noisy(own, f.sigma, rng)
         neighbours = []
         for b in arriving[i]:
+            if b.id not in index:
+                continue
             if limited:
                 xi, yi, _ = state.poses[i]
                 xj, yj, _ = state.poses[index[b.id]]
-                if math.hypot(xi - xj, yi - yj) > channel.range:
+                reach = min([channel.range, *(f.range for f in ranges if f.on_link(b.id, rid))])
+                if math.hypot(xi - xj, yi - yj) > reach:
                     continue
             p = perturbed.get(b.id)
             if p is not None:
@@ -158,6 +210,9 @@ def observe(
                 b = _replace_pose(b, (b.x + ox, b.y + oy, b.theta + oth))
             if noisy_neighbour:
                 b = _replace_pose(b, _noisy(b.pose, channel.neighbour_sigma, rng))
+            for f in bursts:
+                if f.on_link(b.id, rid):
+                    b = _replace_pose(b, _noisy(b.pose, f.sigma, rng))
             neighbours.append(b)
         observations[rid] = Observation(rid, state.tick, t, own[0], own[1], own[2], tuple(neighbours))
     return observations, remaining

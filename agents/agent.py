@@ -28,6 +28,7 @@ from protocol.messages import Broadcast, Command, Event, Observation
 from protocol.unicycle import arc_step, wrap_angle
 
 CONTROLLERS = ("vss", "fl")
+OBSTACLE_PRIORITY = -1
 DEFAULT_MAX_AGE = 0.5
 """Seconds after which a neighbour's last broadcast is no longer used (it is predicted forward until then)."""
 
@@ -88,7 +89,9 @@ def peers_now(heard: tuple[Broadcast, ...], t: float) -> list[Peer]:
     for b in heard:
         age = t - b.t
         x, y, th = arc_step(b.x, b.y, b.theta, b.v, b.omega, age) if age > 0.0 else (b.x, b.y, b.theta)
-        peers.append(Peer(b.id, x, y, th, b.v, b.omega, b.priority))
+        # A failed robot is an obstacle every robot yields to, whatever its priority was.
+        priority = OBSTACLE_PRIORITY if b.mode == "failed" else b.priority
+        peers.append(Peer(b.id, x, y, th, b.v, b.omega, priority))
     return peers
 
 
@@ -137,14 +140,17 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
     events: list[Event] = []
     reference = None
     for p in peers:
-        if p.priority < cfg.priority and (reference is None or p.priority < reference.priority):
+        if OBSTACLE_PRIORITY < p.priority < cfg.priority and (reference is None or p.priority < reference.priority):
             reference = p
     sup_state = state.supervisor
     theta_integral = state.theta_integral
     leaders: tuple[str, ...] = ()
     reason = ""
-    if reference is None and cfg.role == "leader":
+    if reference is None and (cfg.role == "leader" or obs.t >= cfg.max_age):
+        # No live robot of higher priority is heard (after a start-up grace of max_age): this robot is now
+        # the reference, and every robot that hears it makes the same choice without a coordinator.
         mode, (v, omega) = "lead", cfg.lead_velocity
+        reason = "" if cfg.role == "leader" else "no live robot of higher priority heard: taking the lead"
     elif reference is None:
         mode, (v, omega), reason = "hold", (0.0, 0.0), "reference not heard"
     else:

@@ -48,9 +48,13 @@ class Trajectory:
 
     @classmethod
     def from_truth(
-        cls, truths: Sequence[Truth], dt: float, offsets: dict[str, tuple[float, float]], reference: str
+        cls, truths: Sequence[Truth], dt: float, offsets: dict[str, tuple[float, float]], priorities: dict[str, int]
     ) -> Trajectory:
-        """The trajectory of a run from its ground-truth messages, in tick order (the simulator's and the logs')."""
+        """The trajectory of a run from its ground-truth messages, in tick order (the simulator's and the logs').
+
+        The reference at each tick is the live robot of highest priority (lowest number): the robot every
+        follower chooses once the previous reference has failed.
+        """
         if not truths:
             raise ValueError("a run needs at least one ground-truth message")
         ids = truths[0].ids
@@ -58,13 +62,16 @@ class Trajectory:
         poses = np.array([g.poses for g in truths], dtype=np.float64).reshape(len(truths), n, 3)
         modes = np.array([[MODE_CODE[m] for m in g.modes] for g in truths], dtype=np.int64).reshape(len(truths), n)
         last = truths[-1]
+        rank = np.array([priorities[rid] for rid in ids])
+        live = np.array([g.live for g in truths], dtype=bool).reshape(len(truths), n)
+        ranked = np.where(live, rank[None, :], np.iinfo(np.int64).max)
         return cls(
             ids=ids,
             dt=dt,
             ticks=np.array([g.tick for g in truths], dtype=np.int64),
             poses=poses,
             modes=modes,
-            reference=np.full(len(truths), ids.index(reference), dtype=np.int64),
+            reference=np.argmin(ranked, axis=1).astype(np.int64),
             offsets=offsets,
             failed=frozenset(rid for rid, live in zip(ids, last.live, strict=True) if not live),
         )
@@ -149,6 +156,12 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
     robots: dict[str, Any] = {}
     steady: dict[str, Any] = {}
     converged = True
+    changes = np.flatnonzero(traj.reference[1:] != traj.reference[:-1]) + 1
+    out["reference_changes"] = [
+        {"time": float(times[i]), "from": traj.ids[traj.reference[i - 1]], "to": traj.ids[traj.reference[i]]}
+        for i in changes
+    ]
+    final_reference = int(traj.reference[-1]) if len(traj.reference) else -1
     for k, rid in enumerate(traj.ids):
         codes = traj.modes[:, k]
         used = sorted({int(c) for c in np.unique(codes)})
@@ -159,7 +172,9 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
             "modes_used": [MODES[c] for c in used],
             "status": "failed" if rid in traj.failed else "ok",
         }
-        if rid in traj.offsets:
+        if rid in traj.offsets and k == final_reference:
+            entry["status"] = "reference"
+        elif rid in traj.offsets:
             follower_rows = traj.reference != k
             delta, error = slot_errors(traj, rid)
             final = float(error[-1])

@@ -40,8 +40,7 @@ def scenario_from_log(log: RunLog, extra_overrides: tuple[str, ...] | list[str] 
 def trajectory(log: RunLog, scenario: Any) -> Trajectory:
     if not log.truths:
         raise IncompleteLogError(f"{log.path}: no ground-truth samples (world/truth)")
-    offsets = {r.id: r.offset for r in scenario.followers}
-    return Trajectory.from_truth(log.truths, scenario.run.dt, offsets, scenario.leader.id)
+    return Trajectory.from_truth(log.truths, scenario.run.dt, scenario.offsets, scenario.priorities)
 
 
 def mode_timeline(traj: Trajectory) -> dict[str, list[dict[str, Any]]]:

@@ -91,6 +91,14 @@ class Scenario:
         return next(r for r in self.robots if r.role == "leader")
 
     @property
+    def offsets(self) -> dict[str, tuple[float, float]]:
+        return {r.id: r.offset for r in self.followers}
+
+    @property
+    def priorities(self) -> dict[str, int]:
+        return {r.id: r.priority for r in self.robots}
+
+    @property
     def followers(self) -> tuple[RobotSpec, ...]:
         return tuple(r for r in self.robots if r.role == "follower")
 

@@ -117,7 +117,7 @@ def simulate(scenario: Scenario, sink: Sink | None = None, keys: FleetKeys | Non
         command_rows.append(commands)
         pending = transmit(world, pending, state.tick, broadcasts, rng)
         state = integrate(world, state, issued)
-    traj = Trajectory.from_truth(truths, dt, {r.id: r.offset for r in scenario.followers}, scenario.leader.id)
+    traj = Trajectory.from_truth(truths, dt, scenario.offsets, scenario.priorities)
     return SimResult(
         scenario,
         traj,

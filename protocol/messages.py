@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-MODES = ("vr", "orientation", "ll_reference", "ll_follower", "ll_rear", "ll_safe", "lead", "hold")
-"""Modes a robot reports: the paper's six, plus `lead` (the reference robot) and `hold` (no data, v = 0)."""
+MODES = ("vr", "orientation", "ll_reference", "ll_follower", "ll_rear", "ll_safe", "lead", "hold", "failed")
+"""Modes a robot reports: the paper's six, plus `lead` (the reference robot), `hold` (no data, v = 0) and
+`failed`, which only the world reports, for a robot it considers dead (stopped, an obstacle to the rest)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from agents.laws import (
     FlGains,
+    LeaderPoint,
     LLGains,
     OrientationGains,
     Vec2,
@@ -128,6 +129,44 @@ def mode_command(
     return vss_ll(geom, decision.desired, cfg.ll)
 
 
+def lead_command(
+    cfg: AgentConfig, sup_state: SupervisorState, pose: tuple[float, float, float], peers: list[Peer], t: float
+) -> tuple[SupervisorState, str, Vec2, str]:
+    """The reference robot's command: its lead velocity, unless a failed robot is in the way.
+
+    The paper's reference never yields; a failed robot cannot either, so the reference keeps clear of
+    it with the l-l law: the obstacle at the clearance 2D + d, and a point 2(D + d) ahead that moves
+    with the lead speed, which carries the robot past.
+    """
+    v, omega = cfg.lead_velocity
+    sup = cfg.supervisor
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    avoiding = sup_state.mode == "ll_safe"
+    nearest = None
+    for p in peers:
+        if p.priority != OBSTACLE_PRIORITY:
+            continue
+        rho = math.hypot(x - p.x, y - p.y)
+        closing = -v * (c * (p.x - x) + s * (p.y - y)) / rho if rho > 1e-9 else 0.0
+        limit = sup.unsafe_distance + (sup.release_margin if avoiding and p.id in sup_state.conflicts else 0.0)
+        held = avoiding and p.id in sup_state.conflicts and t - sup_state.since < sup.min_dwell
+        if (rho <= limit or rho + min(0.0, closing) * sup.lookahead <= limit or held) and (
+            nearest is None or rho < nearest[0]
+        ):
+            nearest = (rho, p)
+    if nearest is None:
+        return SupervisorState("lead", since=t), "lead", (v, omega), ""
+    obstacle = nearest[1]
+    reach = sup.unsafe_distance
+    ahead = LeaderPoint("ahead", x + reach * c, y + reach * s, v * c, v * s)
+    geom = ll_geometry(pose, obstacle.as_leader(), ahead, sup.D)
+    desired = (sup.clearance, reach - sup.D)
+    command = fl_ll(geom, desired, cfg.fl, cfg.ll) if cfg.controller == "fl" else vss_ll(geom, desired, cfg.ll)
+    since = sup_state.since if avoiding else t
+    return SupervisorState("ll_safe", (obstacle.id,), "", since), "ll_safe", command, f"leading past {obstacle.id}"
+
+
 def _limit(value: float, bound: float) -> float:
     return value if -bound <= value <= bound else math.copysign(bound, value)
 
@@ -149,8 +188,9 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
     if reference is None and (cfg.role == "leader" or obs.t >= cfg.max_age):
         # No live robot of higher priority is heard (after a start-up grace of max_age): this robot is now
         # the reference, and every robot that hears it makes the same choice without a coordinator.
-        mode, (v, omega) = "lead", cfg.lead_velocity
-        reason = "" if cfg.role == "leader" else "no live robot of higher priority heard: taking the lead"
+        sup_state, mode, (v, omega), reason = lead_command(cfg, sup_state, pose, peers, obs.t)
+        if not reason and cfg.role != "leader":
+            reason = "no live robot of higher priority heard: taking the lead"
     elif reference is None:
         mode, (v, omega), reason = "hold", (0.0, 0.0), "reference not heard"
     else:

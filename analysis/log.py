@@ -143,6 +143,7 @@ class RunLog:
     unanswered: dict[str, int] = field(default_factory=dict)
     """Per robot, observations in the log with no command for their tick."""
     bytes_read: int = 0
+    segments: int = 1
 
 
 Record = tuple[Schema | None, ChannelRecord, Message] | Metadata | Attachment
@@ -185,16 +186,48 @@ def records(path: Path, complete: bool) -> Iterator[Record]:
             return
 
 
+def segment_path(path: Path, n: int) -> Path:
+    """The n-th extra segment of a log: run.mcap, run.1.mcap, run.2.mcap, ... (a restarted recorder's files)."""
+    return path if n == 0 else path.with_name(f"{path.stem}.{n}{path.suffix}")
+
+
 def read_run(path: str | Path) -> RunLog:
-    """Read a run log. An unfinished log (its recorder was killed) is read up to its last complete chunk."""
+    """Read a run log, with all its segments, as one run. An unfinished file (its recorder was killed) is read
+    up to its last complete chunk."""
+    path = Path(path)
     # Reading builds millions of acyclic objects; the cyclic collector would rescan them over and over.
     enabled = gc.isenabled()
     gc.disable()
     try:
-        return _read_run(Path(path))
+        log = _read_run(path)
+        n = 1
+        while (more := segment_path(path, n)).exists():
+            _merge(log, _read_run(more))
+            n += 1
+        log.segments = n
+        return log
     finally:
         if enabled:
             gc.enable()
+
+
+def _merge(log: RunLog, more: RunLog) -> None:
+    known = {g.tick for g in log.truths}
+    log.truths = sorted([*log.truths, *(g for g in more.truths if g.tick not in known)], key=lambda g: g.tick)
+    for topic, n in more.counts.items():
+        log.counts[topic] = log.counts.get(topic, 0) + n
+    log.events += more.events
+    log.invalid += more.invalid
+    log.complete = log.complete and more.complete
+    log.stats = more.stats or log.stats
+    log.processes = {**log.processes, **more.processes}
+    log.run = log.run or more.run
+    log.scenario_text = log.scenario_text or more.scenario_text
+    for rid, values in more.latencies.items():
+        log.latencies.setdefault(rid, []).extend(values)
+    for rid, n in more.unanswered.items():
+        log.unanswered[rid] = log.unanswered.get(rid, 0) + n
+    log.bytes_read += more.bytes_read
 
 
 def _read_run(path: Path) -> RunLog:

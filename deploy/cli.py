@@ -412,6 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=text)
         if name == "agent":
             p.add_argument("--id", required=True, help="the robot's id in the scenario")
+            p.add_argument(
+                "--world-timeout", type=float, default=3.0, help="seconds without observations before stopping"
+            )
         if name == "record":
             p.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
             p.add_argument("--scenario", help="scenario file to attach to the log")
@@ -428,6 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the others")
         if name == "world":
             p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="lockstep")
+            p.add_argument(
+                "--command-timeout", type=float, default=2.0, help="seconds without a command before a robot is failed"
+            )
         p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
         p.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
         p.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a fault")

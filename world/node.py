@@ -48,6 +48,8 @@ from protocol.wire import (
 from world.model import Pending, Proximity, integrate, observe, proximity_events, transmit
 
 CLOCKS = ("lockstep", "realtime")
+WAKE_PERIOD = 0.1
+"""Seconds between the watcher's wake-ups of an idle world, to check for overdue commands."""
 LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
 
@@ -84,8 +86,14 @@ class LinkStats:
 class World:
     """The world's state between messages; all physics and channel effects are the pure functions."""
 
-    def __init__(self, scenario: Scenario, session: Any, keys: FleetKeys, clock: str) -> None:
+    def __init__(
+        self, scenario: Scenario, session: Any, keys: FleetKeys, clock: str, command_timeout: float = 2.0
+    ) -> None:
         self.scenario, self.session, self.keys = scenario, session, keys
+        self.command_timeout = command_timeout
+        self.priorities = scenario.priorities
+        self.tick_started = self.run_started = time.perf_counter()
+        self.heard_at: dict[str, float] = {}
         self.params = scenario.world_params()
         self.ids = scenario.ids
         self.rng = np.random.default_rng(scenario.run.seed)
@@ -109,10 +117,34 @@ class World:
     def begin_tick(self) -> None:
         observations, self.pending = observe(self.params, self.state, self.pending, self.rng)
         stamp = encode_stamp(self.state.time(self.params.dt))
-        self.published_at = time.perf_counter()
+        self.published_at = self.tick_started = time.perf_counter()
+        # Failed robots still get observations: a robot that answers in time again rejoins.
         for rid in self.ids:
-            if rid not in self.lost:
-                self.obs_pubs[rid].put(encode_observation(observations[rid]), attachment=stamp)
+            self.obs_pubs[rid].put(encode_observation(observations[rid]), attachment=stamp)
+
+    def fail(self, rid: str, why: str) -> None:
+        """A robot is failed: it stops (v = 0) and stays in the world as an obstacle."""
+        if rid in self.lost:
+            return
+        self.lost.add(rid)
+        self.publish_event(Event("robot_failed", self.state.time(self.params.dt), rid, why))
+
+    def rejoin(self, rid: str) -> None:
+        if rid in self.lost:
+            self.lost.discard(rid)
+            self.publish_event(Event("robot_rejoined", self.state.time(self.params.dt), rid, "commands again"))
+
+    def check_timeouts(self) -> None:
+        """Fail the live robots whose command for this tick is overdue by more than command_timeout."""
+        now = time.perf_counter()
+        for rid in self.ids:
+            if rid in self.lost:
+                continue
+            cmd = self.commands.get(rid)
+            if cmd is not None and cmd.tick >= self.tick:
+                continue
+            if now - self.heard_at.get(rid, self.run_started) > self.command_timeout:
+                self.fail(rid, f"no command for {self.command_timeout:g} s")
 
     def accept(self, key: str, payload: bytes) -> None:
         """A sample on formation/<fleet>/robot/<id>/<kind>: validated, counted if bad, else kept."""
@@ -140,8 +172,10 @@ class World:
             self.stats.invalid += 1
 
     def _command(self, cmd: Command) -> None:
+        self.heard_at[cmd.id] = time.perf_counter()
         if cmd.tick == self.tick:
             self.stats.latencies.append(time.perf_counter() - self.published_at)
+            self.rejoin(cmd.id)
         elif cmd.tick < self.tick:
             self.stats.late_commands += 1
         held = self.commands.get(cmd.id)
@@ -165,9 +199,16 @@ class World:
         t = self.state.time(dt)
         applied: dict[str, tuple[float, float]] = {}
         modes = []
-        for rid in self.ids:
+        for i, rid in enumerate(self.ids):
             cmd = self.commands.get(rid)
-            if rid in self.lost or cmd is None:
+            if rid in self.lost:
+                applied[rid] = (0.0, 0.0)
+                modes.append("failed")
+                x, y, th = self.state.poses[i]
+                # What the others sense of a failed robot: where it stands, and that it is an obstacle.
+                self.fresh[rid] = Broadcast(rid, k, t, x, y, th, 0.0, 0.0, self.priorities[rid], "failed", ())
+                continue
+            if cmd is None:
                 applied[rid] = (0.0, 0.0)
                 modes.append("hold")
                 continue
@@ -211,6 +252,7 @@ class _Watcher(threading.Thread):
         )
         self.stopping = threading.Event()
         self.start_time = 0.0
+        self.last_wake = 0.0
         self.lost: list[str] = []
 
     def run(self) -> None:
@@ -222,6 +264,8 @@ class _Watcher(threading.Thread):
                 if sample.kind == zenoh.SampleKind.DELETE:
                     self.lost.append(rid)
                     woke = True
+            if time.perf_counter() - self.last_wake > WAKE_PERIOD:
+                woke = True
             if self.period is not None and self.start_time:
                 due = self.start_time + next_tick * self.period
                 if time.perf_counter() >= due:
@@ -232,6 +276,7 @@ class _Watcher(threading.Thread):
             else:
                 wait = 0.005
             if woke:
+                self.last_wake = time.perf_counter()
                 self.wake.put(b"")
             if wait > 0:
                 time.sleep(wait)
@@ -252,7 +297,7 @@ def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
         inbox = session.declare_subscriber(f"{keys.prefix}/robot/**", zenoh.handlers.FifoChannel(1 << 16))
         info = serve_info(session, keys, ProcessInfo.here("world", "world"))
         token = session.liveliness().declare_token(keys.service("world"))
-        world = World(scenario, session, keys, clock)
+        world = World(scenario, session, keys, clock, args.command_timeout)
         watcher = _Watcher(session, keys, world, scenario.run.dt if clock == "realtime" else None)
         try:
             wanted = {keys.alive(rid) for rid in scenario.ids} | {keys.service(s) for s in args.await_service or ()}
@@ -276,7 +321,7 @@ def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
 
 
 def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str) -> None:
-    started = time.perf_counter()
+    started = world.run_started = time.perf_counter()
     watcher.start_time = started
     lockstep = clock == "lockstep"
     world.begin_tick()
@@ -284,7 +329,9 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str) -
         sample = inbox.recv()
         key = str(sample.key_expr)
         if f"/{LOCAL}/" in key:
-            world.lost.update(watcher.lost)
+            while watcher.lost:
+                world.fail(watcher.lost.pop(0), "liveliness lost")
+            world.check_timeouts()
             if not lockstep and len(sample.payload) == 8:
                 _advance(world, ticks)
         else:

@@ -80,7 +80,7 @@ def run_agent(scenario: Scenario, rid: str, args: argparse.Namespace) -> int:
     keys = fleet_keys(args)
     raise_on_signals()
     zcfg = zenoh_config(args, listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])
-    invalid = 0
+    invalid = skipped = 0
     watchdog = None
     with zenoh.open(zcfg) as session:
         # One FIFO carries both the observations and the end notice, so the loop blocks in one place.
@@ -98,6 +98,12 @@ def run_agent(scenario: Scenario, rid: str, args: argparse.Namespace) -> int:
             watchdog.start()
             while True:
                 sample = inbox.recv()
+                # Act on the newest observation only: a robot that fell behind (frozen, overloaded) skips
+                # the backlog instead of replaying stale ticks. In lockstep there is never more than one.
+                while (newer := inbox.try_recv()) is not None:
+                    if str(sample.key_expr) == obs_key:
+                        skipped += 1
+                    sample = newer
                 key = str(sample.key_expr)
                 if key != obs_key:
                     if key.endswith("/" + END):

@@ -25,7 +25,7 @@ from deploy.scenario import Scenario
 from protocol.transport import free_port
 from world.faults import Fault
 
-WORLD_LOSS_GRACE = 3.0
+WORLD_LOSS_GRACE = 5.0
 """Seconds the run goes on after the world was killed, so that the robots' reaction is recorded."""
 STOP_TIMEOUT = 10.0
 """Seconds a child gets to exit by itself, and again after SIGTERM, before SIGKILL."""

@@ -250,6 +250,10 @@ class _Watcher(threading.Thread):
         self.wake = session.declare_publisher(
             f"{keys.prefix}/robot/{LOCAL}/wake", allowed_destination=zenoh.Locality.SESSION_LOCAL
         )
+        self.recorder = session.liveliness().declare_subscriber(
+            keys.service("recorder"), history=True, handler=zenoh.handlers.FifoChannel(64)
+        )
+        self.recorder_up = True
         self.stopping = threading.Event()
         self.start_time = 0.0
         self.last_wake = 0.0
@@ -264,6 +268,9 @@ class _Watcher(threading.Thread):
                 if sample.kind == zenoh.SampleKind.DELETE:
                     self.lost.append(rid)
                     woke = True
+            while (sample := self.recorder.try_recv()) is not None:
+                self.recorder_up = sample.kind == zenoh.SampleKind.PUT
+                woke = True
             if time.perf_counter() - self.last_wake > WAKE_PERIOD:
                 woke = True
             if self.period is not None and self.start_time:
@@ -285,6 +292,7 @@ class _Watcher(threading.Thread):
         self.stopping.set()
         self.join(2.0)
         self.alive.undeclare()
+        self.recorder.undeclare()
         self.wake.undeclare()
 
 
@@ -305,7 +313,7 @@ def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
             roster = collect_info(session, keys)
             session.put(keys.roster, msgpack.packb({"version": 1, "type": "roster", "processes": roster}))
             watcher.start()
-            _loop(world, inbox, watcher, scenario.run.ticks, clock)
+            _loop(world, inbox, watcher, scenario.run.ticks, clock, "recorder" in (args.await_service or ()))
             session.put(keys.stats, msgpack.packb(world.stats.as_map()))
             world.publish_event(Event("end", world.state.time(scenario.run.dt), "", f"{world.stats.ticks} ticks"))
             end = msgpack.packb({"version": 1, "type": "end", "tick": world.tick})
@@ -320,7 +328,7 @@ def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
     return 0
 
 
-def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str) -> None:
+def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, recorded: bool) -> None:
     started = world.run_started = time.perf_counter()
     watcher.start_time = started
     lockstep = clock == "lockstep"
@@ -336,7 +344,8 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str) -
                 _advance(world, ticks)
         else:
             world.accept(key, sample.payload.to_bytes())
-        if lockstep and world.ready():
+        # Lockstep also waits for the recorder, when there is one, so that its restart loses nothing.
+        if lockstep and world.ready() and (watcher.recorder_up or not recorded):
             _advance(world, ticks)
     world.stats.wall_time = time.perf_counter() - started
 

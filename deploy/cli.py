@@ -330,6 +330,33 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from deploy.scenario import load_scenario
+    from deploy.sweep import heatmap, parse_axis, sweep
+
+    axes = [parse_axis(v) for v in args.vary]
+    if not 1 <= len(axes) <= 2:
+        raise ScenarioError("--vary", "KIND.KEY", f"give one or two axes, got {len(axes)}")
+    if args.trials < 1:
+        raise ScenarioError("--trials", "N", f"must be at least 1, got {args.trials}")
+    path = _scenario_path(args)
+    load_scenario(path, args.set or ())
+    doc = sweep(path, axes, args.trials, args.set or ())
+    png = heatmap(doc, axes, Path(args.out))
+    if args.json:
+        print(json.dumps(_jsonable({**doc, "heatmap": str(png)})))
+        return 0
+    labels = [a.label for a in axes]
+    print("".join(f"{label:>16}" for label in labels) + f"{'contact-free':>14}{'converged':>11}{'both':>7}")
+    for r in doc["rows"]:
+        cells = "".join(f"{r[label]:>16g}" for label in labels)
+        print(f"{cells}{100 * r['contact_free']:>13.0f}%{100 * r['converged']:>10.0f}%{100 * r['both']:>6.0f}%")
+    print(f"heatmap: {png}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -358,6 +385,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no live progress line")
     run.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a fault (repeatable)")
     run.set_defaults(handler=_cmd_run)
+
+    swp = sub.add_parser("sweep", help="contact-free and converged rates over a grid of channel faults")
+    swp.add_argument("scenario", nargs="?", help="scenario TOML file (default: the bundled column scenario)")
+    swp.add_argument("--vary", action="append", required=True, metavar="KIND.KEY=V1,V2,...", help="a grid axis")
+    swp.add_argument("--trials", type=int, default=5, help="seeds per grid point (5)")
+    swp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
+    swp.add_argument("--out", default="sweep.png", metavar="PNG", help="heatmap file (sweep.png)")
+    swp.add_argument("--json", action="store_true")
+    swp.set_defaults(handler=_cmd_sweep)
 
     ana = sub.add_parser("analyze", help="the summary document of a run from its log, plus channels, modes, events")
     ana.add_argument("log", help="MCAP log of a run")

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agents.agent import AgentState, agent_step, peers_now, remember
-from protocol.messages import Broadcast, Observation
+from protocol.messages import MODES, Broadcast, Observation
 from protocol.unicycle import arc_step
 from tests.conftest import scenario
 
@@ -47,3 +51,33 @@ def test_a_lost_broadcast_is_bridged_instead_of_dropping_to_hold() -> None:
     second = agent_step(cfg, first.state, Observation("F1", 2, 0.02, *sc.robot("F1").pose, ()))
     assert first.command.mode != "hold" and second.command.mode == first.command.mode
     assert second.command.v != 0.0
+
+
+coordinate = st.floats(-1e6, 1e6, allow_nan=False)
+heading = st.floats(-10.0, 10.0, allow_nan=False)
+speed = st.floats(-100.0, 100.0, allow_nan=False)
+peer = st.builds(
+    Broadcast,
+    st.sampled_from(["R", "F2", "X"]),
+    st.integers(0, 100),
+    st.floats(0.0, 1.0),
+    coordinate,
+    coordinate,
+    heading,
+    speed,
+    speed,
+    st.integers(0, 3),
+    st.sampled_from(MODES),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(coordinate, coordinate, heading, st.lists(peer, max_size=4)), min_size=1, max_size=4))
+def test_any_finite_observation_sequence_gives_finite_commands(steps) -> None:  # type: ignore[no-untyped-def]
+    cfg = scenario("column").agent_config("F1")
+    state = AgentState()
+    for tick, (x, y, th, neighbours) in enumerate(steps):
+        out = agent_step(cfg, state, Observation("F1", tick, tick * 0.01, x, y, th, tuple(neighbours)))
+        state = out.state
+        assert math.isfinite(out.command.v) and math.isfinite(out.command.omega)
+        assert out.command.mode in MODES

@@ -152,3 +152,58 @@ def test_omitted_sections_take_the_dataclass_defaults(tmp_path: Path) -> None:
     sc = load_scenario(write_case(tmp_path, text))
     assert (sc.vss, sc.orientation, sc.ll, sc.fl) == (VssGains(), OrientationGains(), LLGains(), FlGains())
     assert sc.supervisor == SupervisorParams(D=3.0, d=1.0, delta=0.3)
+
+
+def test_fault_tables_and_the_fault_flag_give_the_same_plan(tmp_path: Path) -> None:
+    path = tmp_path / "faults.toml"
+    path.write_text(
+        COLUMN
+        + """
+[[faults]]
+kind = "latency"
+delay = 0.1
+jitter = 0.01
+at = 5.0
+until = 9.0
+
+[[faults]]
+kind = "partition"
+groups = [["R", "F1"], ["F2"]]
+
+[[faults]]
+kind = "crash"
+robot = "F1"
+at = 50.0
+"""
+    )
+    from_file = load_scenario(path).faults
+    from_flags = load_scenario(
+        bundled("column"),
+        faults=["latency delay=0.1 jitter=0.01 at=5 until=9", "partition groups=R,F1|F2", "crash robot=F1 at=50"],
+    ).faults
+    assert from_file == from_flags
+    sc = load_scenario(path)
+    assert [f.kind for f in sc.channel.faults] == ["latency", "partition"]
+    assert [f.kind for f in sc.process_faults] == ["crash"]
+    assert load_scenario(bundled("column"), faults=["loss p=0.2 link=F1-F2"]).faults[0].link == ("F1", "F2")
+
+
+@pytest.mark.parametrize(
+    ("spec", "key", "problem"),
+    [
+        ("teleport", "faults[0].kind", "must be one of"),
+        ("loss p=1.5", "faults[0].p", "must be <= 1"),
+        ("loss", "faults[0].p", "is required"),
+        ("latency delay=0.1 p=0.2", "faults[0].p", "is not a key of a latency fault"),
+        ("crash at=3", "faults[0].robot", "needs the robot"),
+        ("crash robot=F9", "faults[0].robot", "no robot with id 'F9'"),
+        ("loss p=0.1 link=F1+F2", "faults[0].link", "must be 'A-B'"),
+        ("loss p=0.1 at=5 until=4", "faults[0].until", "must be later than at"),
+        ("freeze robot=F1", "faults[0].for", "is required"),
+        ("loss p", "loss.p", "expected key=value"),
+    ],
+)
+def test_bad_faults_name_the_key(spec: str, key: str, problem: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), faults=[spec])
+    assert info.value.key == key and problem in info.value.problem

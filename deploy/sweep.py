@@ -1,0 +1,127 @@
+"""`formation sweep`: contact-free and converged rates over a grid of channel faults on every link.
+
+Each grid point adds channel faults to the scenario (`--vary latency.delay=0,0.1` makes the fault
+`latency delay=...` on all links); each trial runs it in process with its own seed (the seed drives loss,
+jitter and noise draws). The in-process run is the lockstep run (tested byte for byte), so these rates
+are those of the distributed system under the same channel.
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from analysis.progress import Progress
+from protocol.errors import ScenarioError
+from world.faults import CHANNEL_KINDS, KIND_KEYS
+
+
+@dataclass(frozen=True, slots=True)
+class Axis:
+    kind: str
+    key: str
+    values: tuple[float, ...]
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind}.{self.key}"
+
+
+def parse_axis(text: str) -> Axis:
+    """`KIND.KEY=V1,V2,...` (a channel fault's key and its values)."""
+    name, sep, values = text.partition("=")
+    kind, dot, key = name.partition(".")
+    if not sep or not dot:
+        raise ScenarioError("--vary", text, "must be KIND.KEY=V1,V2,... (e.g. loss.p=0,0.1,0.3)")
+    if kind not in CHANNEL_KINDS or key not in KIND_KEYS[kind] or kind == "partition":
+        raise ScenarioError("--vary", name, f"must be a numeric key of a channel fault ({', '.join(CHANNEL_KINDS)})")
+    try:
+        numbers = tuple(float(v) for v in values.split(","))
+    except ValueError:
+        raise ScenarioError("--vary", name, f"values must be numbers, got {values!r}") from None
+    return Axis(kind, key, numbers)
+
+
+def _faults(axes: Sequence[Axis], point: tuple[float, ...]) -> list[str]:
+    grouped: dict[str, list[str]] = {}
+    for axis, value in zip(axes, point, strict=True):
+        grouped.setdefault(axis.kind, []).append(f"{axis.key}={value:g}")
+    out = []
+    for kind, items in grouped.items():
+        if kind in ("loss", "duplicate", "reorder") and all(item.endswith("=0") for item in items):
+            continue  # a zero-probability fault changes nothing; leaving it out keeps the baseline exact
+        out.append(" ".join([kind, *items]))
+    return out
+
+
+def _trial(job: tuple[str, list[str], list[str], int]) -> tuple[bool, bool]:
+    from deploy.scenario import load_scenario
+    from deploy.simulate import simulate
+
+    path, overrides, faults, seed = job
+    scenario = load_scenario(path, [*overrides, f"run.seed={seed}"], None, faults)
+    doc = simulate(scenario).summary()
+    return doc["contacts"] == 0, bool(doc["converged"])
+
+
+def sweep(
+    path: str, axes: Sequence[Axis], trials: int, overrides: Sequence[str] = (), workers: int = 2
+) -> dict[str, Any]:
+    points = list(itertools.product(*(a.values for a in axes)))
+    jobs = [(path, list(overrides), _faults(axes, p), seed) for p in points for seed in range(1, trials + 1)]
+    progress = Progress("sweep", len(jobs))
+    results: list[tuple[bool, bool]] = []
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        for result in pool.imap(_trial, jobs):
+            results.append(result)
+            progress.advance()
+    progress.done()
+    rows = []
+    for n, point in enumerate(points):
+        chunk = results[n * trials : (n + 1) * trials]
+        rows.append(
+            {
+                **{a.label: v for a, v in zip(axes, point, strict=True)},
+                "faults": _faults(axes, point),
+                "contact_free": sum(c for c, _ in chunk) / trials,
+                "converged": sum(v for _, v in chunk) / trials,
+                "both": sum(c and v for c, v in chunk) / trials,
+            }
+        )
+    return {"scenario": path, "trials": trials, "axes": [a.label for a in axes], "rows": rows}
+
+
+def heatmap(doc: dict[str, Any], axes: Sequence[Axis], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    if len(axes) == 1:
+        grid = np.array([[r["both"] for r in doc["rows"]]])
+        ylabels = [""]
+    else:
+        a = axes[0]
+        grid = np.array([[r["both"] for r in doc["rows"] if r[a.label] == va] for va in a.values])
+        ylabels = [f"{v:g}" for v in a.values]
+    xs = axes[-1].values
+    image = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="RdYlGn", origin="lower", aspect="auto")
+    ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
+    ax.set_yticks(range(len(ylabels)), ylabels)
+    ax.set_xlabel(axes[-1].label)
+    if len(axes) > 1:
+        ax.set_ylabel(axes[0].label)
+    for (i, j), value in np.ndenumerate(grid):
+        ax.text(j, i, f"{100 * value:.0f}%", ha="center", va="center", fontsize=9)
+    fig.colorbar(image, ax=ax, label="contact-free and converged")
+    ax.set_title(f"{Path(doc['scenario']).stem}: {doc['trials']} trials per cell")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

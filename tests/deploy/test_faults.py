@@ -1,0 +1,145 @@
+"""Fault and latency injection on real processes, with real signals, and a formation that survives it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from analysis.log import read_run
+from deploy.scenario import bundled, load_scenario
+from deploy.simulate import simulate
+from protocol.transport import free_port
+from tests.conftest import Fleet
+
+COLUMN, LINE = str(bundled("column")), str(bundled("line"))
+BAD_LINK = ("loss p=0.2", "latency delay=0.1 jitter=0.01")
+
+
+def run(fleet: Fleet, tmp_path: Path, path: str, *args: str, timeout: float = 300) -> tuple[dict, Path, str]:  # type: ignore[type-arg]
+    log = tmp_path / "run.mcap"
+    proc = fleet.cli("run", path, "--json", "--quiet", "--out", str(log), "--fleet", fleet.name, *args)
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err
+    assert fleet.pids() == []
+    return json.loads(out), log, err
+
+
+def events(log: Path, *kinds: str) -> list[tuple[str, str, float]]:
+    return [(e.kind, e.robot, e.t) for e in read_run(log).events if e.kind in kinds]
+
+
+@pytest.mark.parametrize("name", ["column", "line"])
+def test_100_ms_latency_10_ms_jitter_20_percent_loss_on_all_links(name: str) -> None:
+    doc = simulate(load_scenario(bundled(name), (), None, BAD_LINK)).summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc
+
+
+def test_lockstep_run_under_channel_faults_is_the_simulation(fleet: Fleet, tmp_path: Path) -> None:
+    faults = [a for f in BAD_LINK for a in ("--fault", f)]
+    doc, _, _ = run(fleet, tmp_path, LINE, "--set", "run.duration=30", *faults)
+    sim = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "simulate", LINE, "--json", "--set", "run.duration=30", *faults],
+        capture_output=True, text=True, check=True, timeout=120,
+    )  # fmt: skip
+    expected = json.loads(sim.stdout)
+    assert {k: v for k, v in doc.items() if k != "wall_time"} == {k: v for k, v in expected.items() if k != "wall_time"}
+    assert doc["contacts"] == 0 and doc["converged"]
+
+
+def test_f1_crashes_at_50_s_and_f2_keeps_clear_and_finishes_in_its_slot(fleet: Fleet, tmp_path: Path) -> None:
+    doc, log, _ = run(fleet, tmp_path, COLUMN, "--set", "run.duration=120", "--fault", "crash robot=F1 at=50")
+    assert doc["robots"]["F1"]["status"] == "failed"
+    assert doc["robots"]["F2"]["status"] == "ok" and doc["robots"]["F2"]["final_error"] <= 0.5
+    assert doc["contacts"] == 0 and doc["converged"]
+    (failed,) = events(log, "robot_failed")
+    assert failed[1] == "F1" and 50.0 <= failed[2] < 51.0
+    assert [k for k, _, _ in events(log, "fault")] == ["fault"]
+
+
+def test_leader_loss_hands_the_reference_over_within_1_s_without_contact(fleet: Fleet, tmp_path: Path) -> None:
+    doc, log, _ = run(fleet, tmp_path, COLUMN, "--set", "run.duration=100", "--fault", "leader-loss at=20")
+    (fault,) = events(log, "fault")
+    (change,) = doc["reference_changes"]
+    assert (change["from"], change["to"]) == ("R", "F1")
+    assert 0.0 <= change["time"] - 20.0 <= 1.0 and change["time"] - fault[2] <= 1.0
+    leads = [e for e in read_run(log).events if e.kind == "mode" and e.robot == "F1" and "-> lead" in e.detail]
+    assert leads and leads[0].t - fault[2] <= 1.0
+    assert doc["contacts"] == 0 and doc["converged"]
+    assert doc["robots"]["R"]["status"] == "failed" and doc["robots"]["F1"]["status"] == "reference"
+
+
+def test_freeze_then_crash_and_restart_rejoin_the_formation(fleet: Fleet, tmp_path: Path) -> None:
+    plan = ("freeze robot=F2 at=10 for=3", "crash robot=F1 at=20", "restart robot=F1 at=25")
+    doc, log, _ = run(fleet, tmp_path, COLUMN, "--set", "run.duration=100", *(a for f in plan for a in ("--fault", f)))
+    seen = events(log, "robot_failed", "robot_rejoined")
+    assert [(k, r) for k, r, _ in seen] == [
+        ("robot_failed", "F2"),
+        ("robot_rejoined", "F2"),
+        ("robot_failed", "F1"),
+        ("robot_rejoined", "F1"),
+    ]
+    assert seen[1][2] - seen[0][2] < 4.0  # back within a second of SIGCONT at t = 13
+    assert doc["contacts"] == 0 and doc["converged"]
+    assert all(r["status"] == "ok" for r in doc["robots"].values())
+
+
+def test_world_loss_stops_every_robot_and_they_say_so(fleet: Fleet, tmp_path: Path) -> None:
+    _, log, _ = run(fleet, tmp_path, COLUMN, "--set", "run.duration=60", "--fault", "world-loss at=5")
+    silent = {robot for _, robot, _ in events(log, "world_silent")}
+    assert silent == {"R", "F1", "F2"}
+    assert read_run(log).complete
+
+
+def test_recorder_loss_loses_at_most_1_s_and_segments_read_as_one_run(fleet: Fleet, tmp_path: Path) -> None:
+    doc, log, _ = run(fleet, tmp_path, COLUMN, "--set", "run.duration=60", "--fault", "recorder-loss at=20")
+    whole = read_run(log)
+    assert whole.segments == 2 and (tmp_path / "run.1.mcap").exists()
+    stats = whole.stats or {}
+    rate = stats["ticks"] / stats["wall_time"]
+    missing = 6000 - len(whole.truths)
+    assert 0 < missing <= rate * 1.0, f"{missing} ticks lost at {rate:.0f} ticks/s"
+    assert doc["ticks"] == len(whole.truths)
+
+
+FLOOD = """
+import json, sys, time, zenoh
+cfg = zenoh.Config()
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+fleet = sys.argv[2]
+garbage = [b"", b"\\xc1", b"\\x81\\xa7version\\x02", b"\\x92\\xcb\\x7f\\xf8\\x00\\x00\\x00\\x00\\x00\\x00",
+           b'{"v": NaN}', bytes(range(256)) * 4]
+with zenoh.open(cfg) as s:
+    time.sleep(3.0)
+    for n in range(10000):
+        for key in ("world/F1/obs", "robot/F1/cmd", "robot/R/pose"):
+            s.put(f"formation/{fleet}/{key}", garbage[n % len(garbage)])
+        if n % 500 == 0:
+            time.sleep(0.01)
+print("flooded", flush=True)
+"""
+
+
+def test_a_realtime_run_keeps_its_formation_under_a_garbage_flood(fleet: Fleet, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    script = tmp_path / "flood.py"
+    script.write_text(FLOOD)
+    log = tmp_path / "run.mcap"
+    proc = fleet.cli(
+        "run", LINE, "--clock", "realtime", "--json", "--quiet", "--listen", endpoint, "--set", "run.duration=15",
+        "--out", str(log), "--fleet", fleet.name,
+    )  # fmt: skip
+    flood = subprocess.Popen([sys.executable, str(script), endpoint, fleet.name], stdout=subprocess.PIPE, text=True)
+    fleet.started.append(flood)  # type: ignore[arg-type]
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert flood.communicate(timeout=60)[0].strip() == "flooded"
+    doc = json.loads(out)
+    assert doc["contacts"] == 0 and doc["converged"]
+    stats = read_run(log).stats or {}
+    assert stats["invalid"] >= 10000  # every garbage command and broadcast was counted and dropped
+    assert doc["missed_ticks"] <= 0.25 * 1500 * 3

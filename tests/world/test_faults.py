@@ -1,0 +1,85 @@
+"""Channel faults inside the world's channel model: each acts on its links, in its window, and only then."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocol.messages import Broadcast
+from world.faults import Fault
+from world.model import ChannelParams, WorldParams, WorldState, observe, transmit
+
+IDS = ("A", "B", "C")
+POSES = ((0.0, 0.0, 0.0), (5.0, 0.0, 0.0), (10.0, 0.0, 0.0))
+
+
+def world(*faults: Fault) -> WorldParams:
+    return WorldParams(IDS, 0.01, ChannelParams(faults=faults))
+
+
+def sent(tick: int) -> dict[str, Broadcast]:
+    return {rid: Broadcast(rid, tick, tick * 0.01, *POSES[i], 1.0, 0.0, i, "vr") for i, rid in enumerate(IDS)}
+
+
+def deliveries(params: WorldParams, ticks: int, seed: int = 1) -> list[tuple[int, str, str, int]]:
+    """(arrival tick, receiver, sender, sent tick) for broadcasts sent at ticks 0..ticks-1."""
+    rng = np.random.default_rng(seed)
+    pending: dict[int, tuple[tuple[Broadcast, ...], ...]] = {}
+    got = []
+    for k in range(ticks + 40):
+        obs, pending = observe(params, WorldState(k, POSES), pending, rng)
+        got += [(k, rid, b.id, b.tick) for rid in IDS for b in obs[rid].neighbours]
+        if k < ticks:
+            pending = transmit(params, pending, k, sent(k), rng)
+    return got
+
+
+def test_no_fault_delivers_everything_once_one_tick_later() -> None:
+    got = deliveries(world(), 10)
+    assert len(got) == 10 * 6 and all(arrival == sent + 1 for arrival, _, _, sent in got)
+
+
+def test_partition_cuts_only_the_links_between_groups_and_only_in_its_window() -> None:
+    got = deliveries(world(Fault("partition", at=0.05, until=0.08, groups=(("A", "B"), ("C",)))), 12)
+    cut = {(r, s, k) for _, r, s, k in got if {r, s} & {"C"} and {r, s} != {"C"}}
+    assert all((r, s, k) in cut for r, s in (("A", "C"), ("C", "B")) for k in (0, 4, 8, 11))
+    assert not any((r, s, k) in cut for r, s in (("A", "C"), ("C", "B")) for k in (5, 6, 7))
+    assert sum(1 for _, r, s, k in got if {r, s} == {"A", "B"}) == 24
+
+
+def test_a_link_fault_touches_that_pair_alone() -> None:
+    got = deliveries(world(Fault("loss", p=1.0, link=("A", "C"))), 10)
+    pairs = {frozenset((r, s)) for _, r, s, _ in got}
+    assert frozenset(("A", "C")) not in pairs and len(pairs) == 2
+
+
+def test_latency_with_jitter_stays_within_its_bounds() -> None:
+    got = deliveries(world(Fault("latency", delay=0.1, jitter=0.02)), 200)
+    lags = np.array([arrival - sent for arrival, _, _, sent in got])
+    assert lags.min() >= 1 + 8 and lags.max() <= 1 + 12 and len(set(lags)) >= 4
+    assert np.mean(lags) == pytest.approx(11.0, abs=0.3)
+
+
+def test_duplicate_and_reorder_change_arrivals_as_specified() -> None:
+    dup = deliveries(world(Fault("duplicate", p=0.5)), 200)
+    assert len(dup) == pytest.approx(200 * 6 * 1.5, rel=0.05)
+    late = deliveries(world(Fault("reorder", p=0.5)), 200)
+    lags = np.array([arrival - sent for arrival, _, _, sent in late])
+    assert len(late) == 1200 and set(lags) <= {1, 2, 3, 4} and np.mean(lags > 1) == pytest.approx(0.5, abs=0.05)
+
+
+def test_range_fault_shrinks_the_reach_and_noise_burst_only_adds_noise_in_its_window() -> None:
+    got = deliveries(world(Fault("range", range=6.0)), 5)
+    assert {frozenset((r, s)) for _, r, s, _ in got} == {frozenset(("A", "B")), frozenset(("B", "C"))}
+    params = world(Fault("noise", at=0.0, until=0.02, sigma=(1.0, 1.0, 0.0)))
+    rng = np.random.default_rng(3)
+    noisy, _ = observe(params, WorldState(1, POSES), {}, rng)
+    quiet, _ = observe(params, WorldState(5, POSES), {}, rng)
+    assert noisy["A"].pose != POSES[0] and quiet["A"].pose == POSES[0]
+
+
+def test_a_plan_without_active_faults_draws_nothing_from_the_generator() -> None:
+    params = world(Fault("loss", p=0.5, at=100.0))
+    rng = np.random.default_rng(9)
+    transmit(params, {}, 0, sent(0), rng)
+    assert rng.random() == np.random.default_rng(9).random()

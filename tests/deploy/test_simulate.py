@@ -136,6 +136,7 @@ def test_cli_json_document_has_the_documented_fields() -> None:
         "min_separation_time",
         "contacts",
         "unsafe_time",
+        "reference_changes",
         "converged",
         "robots",
         "steady",

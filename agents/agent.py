@@ -185,12 +185,14 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
     theta_integral = state.theta_integral
     leaders: tuple[str, ...] = ()
     reason = ""
-    if reference is None and (cfg.role == "leader" or obs.t >= cfg.max_age):
-        # No live robot of higher priority is heard (after a start-up grace of max_age): this robot is now
-        # the reference, and every robot that hears it makes the same choice without a coordinator.
+    # A follower takes the lead only when a robot of higher priority is known to have failed and no live one
+    # is heard; every robot that hears the same makes the same choice, without a coordinator. A reference
+    # that is merely silent or late is waited for (hold), not replaced.
+    succeeds = reference is None and any(b.mode == "failed" and b.priority < cfg.priority for b in heard)
+    if reference is None and (cfg.role == "leader" or succeeds):
         sup_state, mode, (v, omega), reason = lead_command(cfg, sup_state, pose, peers, obs.t)
         if not reason and cfg.role != "leader":
-            reason = "no live robot of higher priority heard: taking the lead"
+            reason = "the robots of higher priority have failed: taking the lead"
     elif reference is None:
         mode, (v, omega), reason = "hold", (0.0, 0.0), "reference not heard"
     else:

@@ -5,8 +5,9 @@ ground truth and proximity events, puts the broadcasts through the channel model
 
 - lockstep: tick k is integrated once every live robot's command and broadcast for k have arrived.
   The run is then the in-process simulation, message for message.
-- realtime: ticks follow the wall clock; each robot's newest command is held. A robot-tick without
-  that tick's command is a missed tick; a command that arrives after its tick is counted as late.
+- realtime: ticks follow the wall clock; each robot's newest command is held, for at most COMMAND_HOLD,
+  then the robot is stopped. A robot-tick without that tick's command is a missed tick; a command that
+  arrives after its tick is counted as late.
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ from protocol.wire import (
 from world.model import Pending, Proximity, integrate, observe, proximity_events, transmit
 
 CLOCKS = ("lockstep", "realtime")
+COMMAND_HOLD = 0.1
+"""Seconds of simulated time a robot's last command is held (realtime) before the world stops it."""
 WAKE_PERIOD = 0.1
 """Seconds between the watcher's wake-ups of an idle world, to check for overdue commands."""
 LOCAL = ".world"
@@ -91,6 +94,7 @@ class World:
     ) -> None:
         self.scenario, self.session, self.keys = scenario, session, keys
         self.command_timeout = command_timeout
+        self.hold_ticks = max(1, round(COMMAND_HOLD / scenario.run.dt))
         self.priorities = scenario.priorities
         self.tick_started = self.run_started = time.perf_counter()
         self.heard_at: dict[str, float] = {}
@@ -214,6 +218,11 @@ class World:
                 continue
             if cmd.tick != k:
                 self.stats.missed_ticks += 1
+            if k - cmd.tick > self.hold_ticks:
+                # Like a motor controller's command watchdog: a stale command is not driven on blindly.
+                applied[rid] = (0.0, 0.0)
+                modes.append("hold")
+                continue
             applied[rid] = (cmd.v, cmd.omega)
             modes.append(cmd.mode)
         live = tuple(rid not in self.lost for rid in self.ids)

@@ -143,3 +143,21 @@ def test_a_realtime_run_keeps_its_formation_under_a_garbage_flood(fleet: Fleet, 
     stats = read_run(log).stats or {}
     assert stats["invalid"] >= 10000  # every garbage command and broadcast was counted and dropped
     assert doc["missed_ticks"] <= 0.25 * 1500 * 3
+
+
+def test_realtime_freeze_stops_the_frozen_robot_instead_of_driving_it_blind(fleet: Fleet, tmp_path: Path) -> None:
+    # Found by running it: holding a frozen robot's last command for the 2 s failure timeout drove F2 into R.
+    doc, log, _ = run(
+        fleet,
+        tmp_path,
+        LINE,
+        "--clock",
+        "realtime",
+        "--set",
+        "run.duration=15",
+        "--fault",
+        "freeze robot=F2 at=5 for=3",
+    )
+    assert doc["contacts"] == 0
+    kinds = [(k, r) for k, r, _ in events(log, "robot_failed", "robot_rejoined")]
+    assert kinds == [("robot_failed", "F2"), ("robot_rejoined", "F2")]

@@ -191,6 +191,14 @@ def segment_path(path: Path, n: int) -> Path:
     return path if n == 0 else path.with_name(f"{path.stem}.{n}{path.suffix}")
 
 
+def segments(path: Path) -> list[Path]:
+    """The files of one run: the log and the segments a restarted recorder wrote after it."""
+    found = [path]
+    while (more := segment_path(path, len(found))).exists():
+        found.append(more)
+    return found
+
+
 def read_run(path: str | Path) -> RunLog:
     """Read a run log, with all its segments, as one run. An unfinished file (its recorder was killed) is read
     up to its last complete chunk."""
@@ -199,12 +207,11 @@ def read_run(path: str | Path) -> RunLog:
     enabled = gc.isenabled()
     gc.disable()
     try:
-        log = _read_run(path)
-        n = 1
-        while (more := segment_path(path, n)).exists():
+        files = segments(path)
+        log = _read_run(files[0])
+        for more in files[1:]:
             _merge(log, _read_run(more))
-            n += 1
-        log.segments = n
+        log.segments = len(files)
         return log
     finally:
         if enabled:

@@ -10,7 +10,7 @@ import argparse
 import time
 from pathlib import Path
 
-from analysis.log import has_summary, records
+from analysis.log import has_summary, records, segments
 from analysis.progress import Progress
 from protocol.transport import DEFAULT_ENDPOINT, Interrupted, raise_on_signals, zenoh_config
 from protocol.wire import encode_stamp
@@ -20,10 +20,10 @@ def replay(path: Path, speed: float, args: argparse.Namespace) -> int:
     """Publish every sample; returns how many were published."""
     import zenoh
 
-    complete = has_summary(path)
     samples = [
         (r[2].log_time, r[1].topic, r[2].data, r[2].publish_time)
-        for r in records(path, complete)
+        for part in segments(path)
+        for r in records(part, has_summary(part))
         if type(r) is tuple and r[1].message_encoding == "msgpack" and not r[1].topic.startswith("/")
     ]
     samples.sort(key=lambda s: s[0])

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.agent import AgentState, agent_step
-from analysis.log import read_run, records
+from analysis.log import has_summary, read_run, records, segments
 from analysis.report import scenario_from_log
 from protocol.errors import DecodeError
 from protocol.messages import Broadcast, Command, Observation
@@ -53,11 +53,12 @@ class Verdict:
         return self.divergence is None
 
 
-def _recorded(path: Path, complete: bool) -> dict[str, dict[str, dict[int, Any]]]:
-    """Per robot: its observations, commands and broadcasts by tick, decoded."""
+def _recorded(path: Path) -> dict[str, dict[str, dict[int, Any]]]:
+    """Per robot: its observations, commands and broadcasts by tick, decoded, from every segment."""
     found: dict[str, dict[str, dict[int, Any]]] = {}
     decoders: dict[str, Any] = {"obs": decode_observation, "cmd": decode_command, "pose": decode_broadcast}
-    for record in records(path, complete):
+    every = (r for part in segments(path) for r in records(part, has_summary(part)))
+    for record in every:
         if type(record) is not tuple:
             continue
         topic = record[1].topic
@@ -76,7 +77,7 @@ def verify(path: str | Path, overrides: Sequence[str] = ()) -> Verdict:
     path = Path(path)
     log = read_run(path)
     scenario = scenario_from_log(log, tuple(overrides))
-    recorded = _recorded(path, log.complete)
+    recorded = _recorded(path)
     checked: dict[str, int] = {}
     missing: dict[str, int] = {}
     first: Divergence | None = None
@@ -85,14 +86,21 @@ def verify(path: str | Path, overrides: Sequence[str] = ()) -> Verdict:
         streams = recorded.get(rid, {"obs": {}, "cmd": {}, "pose": {}})
         state = AgentState()
         checked[rid] = missing[rid] = 0
+        restarts = sorted(
+            e.t for e in log.events if e.kind == "fault" and e.robot == rid and e.detail.startswith("restart")
+        )
         for tick in sorted(streams["obs"]):
             obs: Observation = streams["obs"][tick]
-            out = agent_step(cfg, state, obs)
-            state = out.state
             cmd: Command | None = streams["cmd"].get(tick)
             if cmd is None:
+                # Not answered: the robot was down, or skipped it as stale (it acts on the newest only).
                 missing[rid] += 1
                 continue
+            if restarts and obs.t >= restarts[0]:
+                restarts.pop(0)
+                state = AgentState()  # a restarted process starts afresh
+            out = agent_step(cfg, state, obs)
+            state = out.state
             checked[rid] += 1
             found = _compare(rid, tick, "cmd", cmd, out.command, COMMAND_FIELDS)
             pose: Broadcast | None = streams["pose"].get(tick)

@@ -85,6 +85,9 @@ def test_freeze_then_crash_and_restart_rejoin_the_formation(fleet: Fleet, tmp_pa
     assert seen[1][2] - seen[0][2] < 4.0  # back within a second of SIGCONT at t = 13
     assert doc["contacts"] == 0 and doc["converged"]
     assert all(r["status"] == "ok" for r in doc["robots"].values())
+    # The log still re-verifies: answered observations only, and F1 afresh after its restart.
+    verified = subprocess.run([sys.executable, "-m", "deploy.cli", "verify", str(log)], capture_output=True, text=True)
+    assert verified.returncode == 0, verified.stderr
 
 
 def test_world_loss_stops_every_robot_and_they_say_so(fleet: Fleet, tmp_path: Path) -> None:
@@ -103,6 +106,8 @@ def test_recorder_loss_loses_at_most_1_s_and_segments_read_as_one_run(fleet: Fle
     missing = 6000 - len(whole.truths)
     assert 0 < missing <= rate * 1.0, f"{missing} ticks lost at {rate:.0f} ticks/s"
     assert doc["ticks"] == len(whole.truths)
+    verified = subprocess.run([sys.executable, "-m", "deploy.cli", "verify", str(log)], capture_output=True, text=True)
+    assert verified.returncode == 0, verified.stderr
 
 
 FLOOD = """

@@ -100,6 +100,7 @@ class Launch:
         """Wait for the world to finish; False if a child failed or a signal asked us to stop first."""
         pending = sorted(self.scenario.process_faults, key=lambda f: f.at)
         resume: list[tuple[float, Fault]] = []
+        wall_resume: list[tuple[float, Fault]] = []
         world_lost_at = None
         while True:
             if self.interrupted:
@@ -122,6 +123,13 @@ class Launch:
                     self._inject(fault, monitor)
                     if fault.kind == "freeze":
                         resume.append((fault.at + fault.hold, fault))
+                    elif fault.kind == "world-loss" and fault.hold:
+                        wall_resume.append((time.monotonic() + fault.hold, fault))
+                for due, fault in list(wall_resume):
+                    if due <= time.monotonic():
+                        wall_resume.remove((due, fault))
+                        self._signal("world", signal.SIGCONT)
+                        monitor.event("fault", "", f"world back: SIGCONT after {fault.hold:g} s")
                 for due, fault in list(resume):
                     if due <= t:
                         resume.remove((due, fault))
@@ -139,7 +147,9 @@ class Launch:
         target = fault.robot
         if fault.kind == "leader-loss":
             target = monitor.reference or self.scenario.leader.id
-        if fault.kind in ("crash", "leader-loss", "restart", "world-loss", "recorder-loss"):
+        if fault.kind == "world-loss" and fault.hold:
+            self._signal("world", signal.SIGSTOP)
+        elif fault.kind in ("crash", "leader-loss", "restart", "world-loss", "recorder-loss"):
             name = {"world-loss": "world", "recorder-loss": "recorder"}.get(fault.kind, target)
             p = self.children[name]
             if p.poll() is None:

@@ -550,6 +550,8 @@ def _faults(top: _Table, source: str, ids: set[str]) -> tuple[Fault, ...]:
             values["groups"] = tuple(tuple(g) for g in groups)
         if kind == "freeze":
             values["hold"] = t.number("for", low=0.0, strict_low=True)
+        if kind == "world-loss":
+            values["hold"] = t.number("for", 0.0, low=0.0)
         t.finish()
         faults.append(Fault(kind, at, until, robot, link, **values))
     return tuple(faults)

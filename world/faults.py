@@ -26,7 +26,7 @@ KIND_KEYS: dict[str, tuple[str, ...]] = {
     "freeze": ("for",),
     "restart": (),
     "leader-loss": (),
-    "world-loss": (),
+    "world-loss": ("for",),
     "recorder-loss": (),
 }
 """The keys of each kind besides kind, at, until, robot and link."""
@@ -49,7 +49,8 @@ class Fault:
     groups: tuple[tuple[str, ...], ...] = ()
     sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
     hold: float = 0.0
-    """`for` of a freeze: seconds before the process is continued."""
+    """`for` of a freeze (simulated seconds) or of a world-loss (wall seconds: the world's clock stops with
+    it): how long before the process is continued. A world-loss without it kills the world for good."""
 
     @property
     def is_channel(self) -> bool:
@@ -84,6 +85,7 @@ class Fault:
             "partition": "groups=" + "|".join(",".join(g) for g in self.groups),
             "noise": "sigma=" + ",".join(f"{s:g}" for s in self.sigma),
             "freeze": f"for={self.hold:g}",
+            "world-loss": f"for={self.hold:g}" if self.hold else "",
         }.get(self.kind, "")
         until = "" if math.isinf(self.until) else f" until={self.until:g}"
         return f"{self.kind} at={self.at:g}{until}{where} {values}".strip()

@@ -52,6 +52,8 @@ CLOCKS = ("lockstep", "realtime")
 COMMAND_HOLD = 0.1
 """Seconds of simulated time a robot's last command is held (realtime) before the world stops it."""
 WAKE_PERIOD = 0.1
+STALL = 0.5
+"""A gap this long between two turns of the watcher means the world process itself was stopped."""
 """Seconds between the watcher's wake-ups of an idle world, to check for overdue commands."""
 LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
@@ -137,6 +139,12 @@ class World:
         if rid in self.lost:
             self.lost.discard(rid)
             self.publish_event(Event("robot_rejoined", self.state.time(self.params.dt), rid, "commands again"))
+
+    def forgive(self, stall: float) -> None:
+        """The world itself was stopped for `stall` seconds: the robots were not late meanwhile."""
+        self.run_started += stall
+        self.tick_started += stall
+        self.heard_at = {rid: t + stall for rid, t in self.heard_at.items()}
 
     def check_timeouts(self) -> None:
         """Fail the live robots whose command for this tick is overdue by more than command_timeout."""
@@ -267,11 +275,18 @@ class _Watcher(threading.Thread):
         self.start_time = 0.0
         self.last_wake = 0.0
         self.lost: list[str] = []
+        self.stalls: list[float] = []
 
     def run(self) -> None:
         next_tick = 1
+        last = time.perf_counter()
         while not self.stopping.is_set():
             woke = False
+            now = time.perf_counter()
+            if now - last > STALL:
+                self.stalls.append(now - last)  # the whole process was stopped (SIGSTOP) or starved
+                woke = True
+            last = now
             while (sample := self.alive.try_recv()) is not None:
                 rid = str(sample.key_expr).rsplit("/", 1)[-1]
                 if sample.kind == zenoh.SampleKind.DELETE:
@@ -346,6 +361,8 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, r
         sample = inbox.recv()
         key = str(sample.key_expr)
         if f"/{LOCAL}/" in key:
+            while watcher.stalls:
+                world.forgive(watcher.stalls.pop(0))
             while watcher.lost:
                 world.fail(watcher.lost.pop(0), "liveliness lost")
             world.check_timeouts()

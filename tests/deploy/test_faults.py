@@ -166,3 +166,12 @@ def test_realtime_freeze_stops_the_frozen_robot_instead_of_driving_it_blind(flee
     assert doc["contacts"] == 0
     kinds = [(k, r) for k, r, _ in events(log, "robot_failed", "robot_rejoined")]
     assert kinds == [("robot_failed", "F2"), ("robot_rejoined", "F2")]
+
+
+def test_a_world_outage_stops_the_robots_and_they_resume_when_it_returns(fleet: Fleet, tmp_path: Path) -> None:
+    doc, log, _ = run(fleet, tmp_path, COLUMN, "--set", "run.duration=60", "--fault", "world-loss at=10 for=5")
+    said = events(log, "world_silent", "world_back", "robot_failed")
+    assert {r for k, r, _ in said if k == "world_silent"} == {"R", "F1", "F2"}
+    assert {r for k, r, _ in said if k == "world_back"} == {"R", "F1", "F2"}
+    assert not [k for k, _, _ in said if k == "robot_failed"]  # the world's own stop is not the robots' fault
+    assert doc["contacts"] == 0 and doc["converged"]

@@ -98,7 +98,7 @@ class World:
         self.command_timeout = command_timeout
         self.hold_ticks = max(1, round(COMMAND_HOLD / scenario.run.dt))
         self.priorities = scenario.priorities
-        self.tick_started = self.run_started = time.perf_counter()
+        self.tick_started = self.run_started = self.last_check = time.perf_counter()
         self.heard_at: dict[str, float] = {}
         self.params = scenario.world_params()
         self.ids = scenario.ids
@@ -149,6 +149,10 @@ class World:
     def check_timeouts(self) -> None:
         """Fail the live robots whose command for this tick is overdue by more than command_timeout."""
         now = time.perf_counter()
+        gap, self.last_check = now - self.last_check, now
+        if gap > STALL:
+            # Checks come at least every WAKE_PERIOD; a longer gap means the world itself was stopped.
+            self.forgive(gap)
         for rid in self.ids:
             if rid in self.lost:
                 continue
@@ -275,7 +279,6 @@ class _Watcher(threading.Thread):
         self.start_time = 0.0
         self.last_wake = 0.0
         self.lost: list[str] = []
-        self.stalls: list[float] = []
 
     def run(self) -> None:
         next_tick = 1
@@ -284,8 +287,7 @@ class _Watcher(threading.Thread):
             woke = False
             now = time.perf_counter()
             if now - last > STALL:
-                self.stalls.append(now - last)  # the whole process was stopped (SIGSTOP) or starved
-                woke = True
+                woke = True  # the whole process was stopped (SIGSTOP): let the world look at once
             last = now
             while (sample := self.alive.try_recv()) is not None:
                 rid = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -353,7 +355,7 @@ def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
 
 
 def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, recorded: bool) -> None:
-    started = world.run_started = time.perf_counter()
+    started = world.run_started = world.last_check = time.perf_counter()
     watcher.start_time = started
     lockstep = clock == "lockstep"
     world.begin_tick()
@@ -361,8 +363,6 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, r
         sample = inbox.recv()
         key = str(sample.key_expr)
         if f"/{LOCAL}/" in key:
-            while watcher.stalls:
-                world.forgive(watcher.stalls.pop(0))
             while watcher.lost:
                 world.fail(watcher.lost.pop(0), "liveliness lost")
             world.check_timeouts()

@@ -84,7 +84,8 @@ def test_freeze_then_crash_and_restart_rejoin_the_formation(fleet: Fleet, tmp_pa
         ("robot_failed", "F1"),
         ("robot_rejoined", "F1"),
     ]
-    assert seen[1][2] - seen[0][2] < 4.0  # back within a second of SIGCONT at t = 13
+    thawed = [e.t for e in read_run(log).events if e.kind == "fault" and e.detail.startswith("freeze over")]
+    assert len(thawed) == 1 and seen[1][2] - thawed[0] <= 1.0  # back within a second of SIGCONT
     assert doc["contacts"] == 0 and doc["converged"]
     assert all(r["status"] == "ok" for r in doc["robots"].values())
     # The log still re-verifies: answered observations only, and F1 afresh after its restart.

@@ -91,12 +91,12 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
     import time
     from pathlib import Path
 
-    import msgpack
-
     from analysis.foxglove import ViewerTap
     from analysis.log import RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
     from deploy.simulate import simulate
     from protocol.keys import FleetKeys
+    from protocol.wire import encode_map
+    from world.model import LinkStats
 
     writer = LogWriter(Path(args.out))
     writer.attach(SCENARIO_ATTACHMENT, Path(path).read_bytes())
@@ -119,9 +119,8 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
 
     try:
         result = simulate(scenario, sink, keys)
-        stats = {"version": 1, "type": "stats", "clock": "simulate", "ticks": scenario.run.ticks}
-        stats["wall_time"] = result.wall_time
-        writer.write(keys.stats, msgpack.packb(stats), time.time_ns(), round(scenario.run.duration * 1e9))
+        stats = LinkStats("simulate", scenario.run.ticks, result.wall_time).as_map()
+        writer.write(keys.stats, encode_map("stats", stats), time.time_ns(), round(scenario.run.duration * 1e9))
         return result
     finally:
         writer.finish()

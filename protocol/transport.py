@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import posixpath
 import signal
 import socket
 import sys
@@ -22,6 +23,7 @@ import zenoh
 
 from protocol.errors import FormationError, ScenarioError
 from protocol.keys import FleetKeys
+from protocol.wire import encode_map
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
@@ -112,7 +114,7 @@ class ProcessInfo:
 
 def serve_info(session: Any, keys: FleetKeys, info: ProcessInfo) -> Any:
     """Declare the queryable that tells the world who this process is."""
-    payload = msgpack.packb({"version": 1, "type": "info", **info.as_map()})
+    payload = encode_map("info", info.as_map())
     key = keys.info(info.name)
 
     def reply(query: Any) -> None:
@@ -142,7 +144,10 @@ def await_tokens(session: Any, wanted: set[str], timeout: float, what: str) -> N
     seen: set[str] = set()
     deadline = time.monotonic() + timeout
     sub = session.liveliness().declare_subscriber(
-        f"{_common_prefix(wanted)}/**", history=True, handler=zenoh.handlers.FifoChannel(1024)
+        # `a/b/**` also matches `a/b` itself, so one subscriber covers every wanted key.
+        f"{posixpath.commonpath(list(wanted))}/**",
+        history=True,
+        handler=zenoh.handlers.FifoChannel(1024),
     )
     try:
         while not wanted <= seen:
@@ -159,16 +164,6 @@ def await_tokens(session: Any, wanted: set[str], timeout: float, what: str) -> N
                 seen.discard(str(sample.key_expr))
     finally:
         sub.undeclare()
-
-
-def _common_prefix(keys: set[str]) -> str:
-    parts = [k.split("/") for k in keys]
-    prefix = []
-    for chunks in zip(*parts, strict=False):
-        if len(set(chunks)) != 1:
-            break
-        prefix.append(chunks[0])
-    return "/".join(prefix[:-1] if len(prefix) == len(parts[0]) else prefix)
 
 
 def report(message: str) -> None:

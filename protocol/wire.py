@@ -102,6 +102,11 @@ def decode_stamp(attachment: bytes | None) -> int | None:
     return value if value >= 0 else None
 
 
+def encode_map(kind: str, fields: dict[str, Any]) -> bytes:
+    """A plain message (info, roster, stats, end): a msgpack map with version and type, read by any decoder."""
+    return _pack({"version": VERSION, "type": kind, **fields})
+
+
 def _pack(doc: dict[str, Any]) -> bytes:
     data: bytes = msgpack.packb(doc, use_bin_type=True)
     return data

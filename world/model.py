@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -74,6 +75,33 @@ class WorldParams:
     channel: ChannelParams = field(default_factory=ChannelParams)
     contact_distance: float = 0.0
     unsafe_distance: float = 0.0
+
+
+@dataclass
+class LinkStats:
+    """What the world saw of the robots' traffic; published as `world/stats` at the end of the run."""
+
+    clock: str
+    ticks: int = 0
+    wall_time: float = 0.0
+    missed_ticks: int = 0
+    late_commands: int = 0
+    invalid: int = 0
+    latencies: list[float] = field(default_factory=list)
+
+    def as_map(self) -> dict[str, Any]:
+        lat = np.array(self.latencies) if self.latencies else None
+        return {
+            "clock": self.clock,
+            "ticks": self.ticks,
+            "wall_time": self.wall_time,
+            "missed_ticks": self.missed_ticks,
+            "late_commands": self.late_commands,
+            "invalid": self.invalid,
+            "latency": None
+            if lat is None
+            else {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": len(lat)},
+        }
 
 
 @dataclass(frozen=True, slots=True)

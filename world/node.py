@@ -15,10 +15,8 @@ from __future__ import annotations
 import argparse
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
-import msgpack
 import numpy as np
 import zenoh
 
@@ -42,11 +40,12 @@ from protocol.wire import (
     decode_broadcast,
     decode_command,
     encode_event,
+    encode_map,
     encode_observation,
     encode_stamp,
     encode_truth,
 )
-from world.model import Pending, Proximity, integrate, observe, proximity_events, transmit
+from world.model import LinkStats, Pending, Proximity, integrate, observe, proximity_events, transmit
 
 CLOCKS = ("lockstep", "realtime")
 COMMAND_HOLD = 0.1
@@ -57,35 +56,6 @@ STALL = 0.5
 """Seconds between the watcher's wake-ups of an idle world, to check for overdue commands."""
 LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
-
-
-@dataclass
-class LinkStats:
-    """What the world saw of the robots' traffic; published as `world/stats` at the end of the run."""
-
-    clock: str
-    ticks: int = 0
-    wall_time: float = 0.0
-    missed_ticks: int = 0
-    late_commands: int = 0
-    invalid: int = 0
-    latencies: list[float] = field(default_factory=list)
-
-    def as_map(self) -> dict[str, Any]:
-        lat = np.array(self.latencies) if self.latencies else None
-        return {
-            "version": 1,
-            "type": "stats",
-            "clock": self.clock,
-            "ticks": self.ticks,
-            "wall_time": self.wall_time,
-            "missed_ticks": self.missed_ticks,
-            "late_commands": self.late_commands,
-            "invalid": self.invalid,
-            "latency": None
-            if lat is None
-            else {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": len(lat)},
-        }
 
 
 class World:
@@ -337,12 +307,12 @@ def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
             wanted = {keys.alive(rid) for rid in scenario.ids} | {keys.service(s) for s in args.await_service or ()}
             await_tokens(session, wanted, args.start_timeout, "world")
             roster = collect_info(session, keys)
-            session.put(keys.roster, msgpack.packb({"version": 1, "type": "roster", "processes": roster}))
+            session.put(keys.roster, encode_map("roster", {"processes": roster}))
             watcher.start()
             _loop(world, inbox, watcher, scenario.run.ticks, clock, "recorder" in (args.await_service or ()))
-            session.put(keys.stats, msgpack.packb(world.stats.as_map()))
+            session.put(keys.stats, encode_map("stats", world.stats.as_map()))
             world.publish_event(Event("end", world.state.time(scenario.run.dt), "", f"{world.stats.ticks} ticks"))
-            end = msgpack.packb({"version": 1, "type": "end", "tick": world.tick})
+            end = encode_map("end", {"tick": world.tick})
             for rid in scenario.ids:
                 session.put(keys.end(rid), end)
         except Interrupted:

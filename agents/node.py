@@ -31,9 +31,6 @@ from protocol.transport import (
 )
 from protocol.wire import decode_observation, encode_broadcast, encode_command, encode_event, encode_stamp
 
-END = "end"
-"""The last chunk of the world's `world/<id>/end` key: the run is over."""
-
 
 class WorldWatchdog(threading.Thread):
     """Stops the robot when the world goes quiet: after `timeout` seconds without an observation it commands
@@ -93,7 +90,7 @@ def run_agent(scenario: Scenario, rid: str, args: argparse.Namespace) -> int:
             await_tokens(session, {keys.service(name) for name in args.await_service or ()}, args.start_timeout, rid)
             token = session.liveliness().declare_token(keys.alive(rid))
             state = AgentState()
-            obs_key = keys.obs(rid)
+            obs_key, end_key = keys.obs(rid), keys.end(rid)
             watchdog = WorldWatchdog(session, keys, rid, cmd_pub, args.world_timeout)
             watchdog.start()
             while True:
@@ -106,7 +103,7 @@ def run_agent(scenario: Scenario, rid: str, args: argparse.Namespace) -> int:
                     sample = newer
                 key = str(sample.key_expr)
                 if key != obs_key:
-                    if key.endswith("/" + END):
+                    if key == end_key:
                         break
                     continue
                 try:

@@ -54,10 +54,6 @@ class Launch:
     segments: int = 0
     _endpoint: str = ""
 
-    @property
-    def endpoint(self) -> str:
-        return self.listen or f"tcp/127.0.0.1:{free_port()}"
-
     def _common(self) -> list[str]:
         args = ["--scenario", self.scenario_path, "--fleet", self.fleet]
         for item in self.overrides:
@@ -74,7 +70,7 @@ class Launch:
         )
 
     def start(self) -> str:
-        self._endpoint = endpoint = self.endpoint
+        self._endpoint = endpoint = self.listen or f"tcp/127.0.0.1:{free_port()}"
         self._spawn_recorder(self.out)
         common = self._common()
         self._spawn("world", ["world", "--clock", self.clock, "--listen", endpoint, "--await", "recorder", *common])

@@ -142,7 +142,6 @@ class RunLog:
     """Per robot, seconds from an observation's receipt to the receipt of the command for the same tick."""
     unanswered: dict[str, int] = field(default_factory=dict)
     """Per robot, observations in the log with no command for their tick."""
-    bytes_read: int = 0
     segments: int = 1
 
 
@@ -234,11 +233,9 @@ def _merge(log: RunLog, more: RunLog) -> None:
         log.latencies.setdefault(rid, []).extend(values)
     for rid, n in more.unanswered.items():
         log.unanswered[rid] = log.unanswered.get(rid, 0) + n
-    log.bytes_read += more.bytes_read
 
 
 def _read_run(path: Path) -> RunLog:
-    path = Path(path)
     if not path.exists():
         raise LogError(f"{path}: no such file")
     complete = has_summary(path)
@@ -284,7 +281,6 @@ def _read_run(path: Path) -> RunLog:
         cmd_times = commanded.get(rid, {})
         log.latencies[rid] = [(cmd_times[t] - lt) / 1e9 for t, lt in obs_times.items() if t in cmd_times]
         log.unanswered[rid] = sum(1 for t in obs_times if t not in cmd_times)
-    log.bytes_read = path.stat().st_size
     return log
 
 

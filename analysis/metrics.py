@@ -124,6 +124,13 @@ def pair_distances(poses: FloatArray) -> tuple[FloatArray, list[tuple[int, int]]
     return dist, pairs
 
 
+def entries(dist: FloatArray, limit: float) -> IntArray:
+    """(tick, pair) of each time a pair came closer than `limit` (already closer at the first tick counts)."""
+    inside = dist < limit
+    found: IntArray = np.argwhere(np.vstack([inside[:1], inside[1:] & ~inside[:-1]]))
+    return found
+
+
 def _stats(values: FloatArray) -> dict[str, float]:
     if values.size == 0:
         return {"mean": math.nan, "amplitude": math.nan}
@@ -143,9 +150,7 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
         out["min_separation"] = float(dist[tick, pair])
         out["min_separation_pair"] = sorted([traj.ids[i], traj.ids[j]])
         out["min_separation_time"] = float(times[tick])
-        inside = dist < params.contact_distance
-        entered = inside[1:] & ~inside[:-1]
-        out["contacts"] = int(inside[0].sum() + entered.sum())
+        out["contacts"] = len(entries(dist, params.contact_distance))
         out["unsafe_time"] = float((dist <= params.unsafe_distance).any(axis=1).sum() * traj.dt)
     else:
         out.update(

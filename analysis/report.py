@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from analysis.log import RunLog, read_run
-from analysis.metrics import MetricParams, Trajectory, pair_distances
+from analysis.metrics import MetricParams, Trajectory, entries, pair_distances
 from protocol.errors import FormationError, ScenarioError
 
 
@@ -66,9 +66,8 @@ def proximity_entries(traj: Trajectory, params: MetricParams) -> list[dict[str, 
 
     dist, pairs = pair_distances(traj.poses)
     events = []
-    for level, inside in (("contact", dist < params.contact_distance), ("unsafe", dist < params.unsafe_distance)):
-        entered = np.argwhere(np.vstack([inside[:1], inside[1:] & ~inside[:-1]]))
-        for tick, p in entered:
+    for level, limit in (("contact", params.contact_distance), ("unsafe", params.unsafe_distance)):
+        for tick, p in entries(dist, limit):
             i, j = pairs[p]
             a, b = traj.ids[i], traj.ids[j]
             events.append(
@@ -90,13 +89,16 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
     return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
 
 
-def summary_from_log(scenario: Any, log: RunLog, window: tuple[float, float] | None = None) -> dict[str, Any]:
+def summary_from_log(
+    scenario: Any, log: RunLog, window: tuple[float, float] | None = None, traj: Trajectory | None = None
+) -> dict[str, Any]:
     """The summary document of `formation simulate`, computed from a recording (plus the scenario); realtime
     runs add the world's latency and missed-tick counts."""
     from deploy.simulate import build_summary
 
     stats = log.stats or {}
-    doc = build_summary(scenario, trajectory(log, scenario), float(stats.get("wall_time", 0.0)), window)
+    traj = traj if traj is not None else trajectory(log, scenario)
+    doc = build_summary(scenario, traj, float(stats.get("wall_time", 0.0)), window)
     if stats.get("clock") == "realtime":
         latency = stats.get("latency") or {}
         doc["latency"] = {"p50": latency.get("p50"), "p99": latency.get("p99")}
@@ -109,8 +111,8 @@ def analyze(path: str | Path, window: tuple[float, float] | None = None) -> dict
     """The analysis document of a log (README, "formation analyze")."""
     log = read_run(path)
     scenario = scenario_from_log(log)
-    doc = summary_from_log(scenario, log, window)
     traj = trajectory(log, scenario)
+    doc = summary_from_log(scenario, log, window, traj)
     ticks = [g.tick for g in log.truths]
     doc["log"] = {
         "path": str(log.path),

@@ -48,10 +48,6 @@ class Verdict:
     missing: dict[str, int]
     """Per robot, observations whose command is not in the log (not checked)."""
 
-    @property
-    def ok(self) -> bool:
-        return self.divergence is None
-
 
 def _recorded(path: Path) -> dict[str, dict[str, dict[int, Any]]]:
     """Per robot: its observations, commands and broadcasts by tick, decoded, from every segment."""

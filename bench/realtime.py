@@ -6,6 +6,8 @@ Runs `formation run column.toml --clock realtime` and, in the same run, a bare P
 sleeps to the same 10 ms tick deadlines (nothing else: the ceiling of any Python realtime loop here).
 A world tick handled more than dt late makes the robots miss it, so the bare loop's fraction of
 deadlines overshot by more than dt is what the runtime's missed-tick fraction should be compared with.
+From the run's log it also counts the robot answers slower than one tick and the world's own stalls and
+catch-up bursts (the spacing of its ground-truth samples), which tell where missed ticks come from.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -32,6 +35,20 @@ def bare_timer(duration: float, dt: float) -> np.ndarray:
     return np.array(lateness)
 
 
+def where_ticks_go(log: Path, dt: float) -> tuple[dict[str, int], np.ndarray]:
+    """From a realtime log: per robot, observations answered more than one tick later (by log time), and the
+    spacing of the world's ticks (log times of its ground truth), which shows its own stalls and catch-ups."""
+    from mcap.reader import make_reader
+
+    from analysis.log import read_run
+
+    run = read_run(log)
+    slow = {rid: int(sum(1 for s in lat if s > dt)) for rid, lat in sorted(run.latencies.items())}
+    with open(log, "rb") as f:
+        times = [m.log_time for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith("/world/truth")]
+    return slow, np.diff(np.array(sorted(times))) / 1e9
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--duration", type=float, default=30.0)
@@ -46,7 +63,8 @@ def main() -> int:
             ],
             check=True, capture_output=True, text=True,
         )  # fmt: skip
-    doc = json.loads(done.stdout)
+        doc = json.loads(done.stdout)
+        slow, spacing = where_ticks_go(Path(tmp) / "rt.mcap", doc["dt"])
     robot_ticks = doc["ticks"] * len(doc["robots"])
     late = bare_timer(args.duration, doc["dt"])
     print(f"formation run --clock realtime, column, {args.duration:g} s simulated:")
@@ -56,6 +74,12 @@ def main() -> int:
     missed = doc["missed_ticks"]
     print(f"  missed robot-ticks {missed} of {robot_ticks} ({100 * missed / robot_ticks:.1f} %)")
     print(f"  contacts {doc['contacts']}, converged {doc['converged']}")
+    per_robot = ", ".join(f"{rid} {n}" for rid, n in slow.items())
+    print(f"  from the log: robot answers slower than one tick: {per_robot} (of {doc['ticks']} ticks each)")
+    print(
+        f"  world tick spacing: max {spacing.max() * 1e3:.0f} ms, {int((spacing > 1.5 * doc['dt']).sum())} stalls over "
+        f"1.5 dt, {int((spacing < 0.5 * doc['dt']).sum())} catch-up intervals under 0.5 dt"
+    )
     print("bare 10 ms sleep loop, same machine, same length, alone:")
     print(
         f"  lateness p50 {np.percentile(late, 50) * 1e3:.2f} ms, p99 {np.percentile(late, 99) * 1e3:.2f} ms, "

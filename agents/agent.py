@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from agents.laws import (
+from formation.agents.laws import (
     FlGains,
     LeaderPoint,
     LLGains,
@@ -24,9 +24,9 @@ from agents.laws import (
     vss_orientation,
     vss_vr,
 )
-from agents.supervisor import Decision, Peer, SupervisorParams, SupervisorState, decide
-from protocol.messages import Broadcast, Command, Event, Observation
-from protocol.unicycle import arc_step, wrap_angle
+from formation.agents.supervisor import Decision, Peer, SupervisorParams, SupervisorState, decide
+from formation.protocol.messages import Broadcast, Command, Event, Observation
+from formation.protocol.unicycle import arc_step, wrap_angle
 
 CONTROLLERS = ("vss", "fl")
 OBSTACLE_PRIORITY = -1
@@ -61,7 +61,6 @@ class AgentState:
     leaders: tuple[str, ...] = ()
     supervisor: SupervisorState = field(default_factory=SupervisorState)
     theta_integral: float = 0.0
-    suppressed: int = 0
     heard: tuple[Broadcast, ...] = ()
     """The newest broadcast heard from each neighbour, kept across ticks so a lost message is bridged."""
 
@@ -123,7 +122,7 @@ def mode_command(
             return 0.0, fl_orientation(pose[2], reference.theta, reference.omega, cfg.fl)
         return 0.0, vss_orientation(pose[2], reference.theta, reference.omega, theta_integral, cfg.orientation)
     assert decision.leaders is not None and decision.desired is not None
-    geom = ll_geometry(pose, decision.leaders[0], decision.leaders[1], cfg.supervisor.D)
+    geom = ll_geometry(pose, decision.leaders[0], decision.leaders[1], cfg.supervisor.body.D)
     if cfg.controller == "fl":
         return fl_ll(geom, decision.desired, cfg.fl, cfg.ll)
     return vss_ll(geom, decision.desired, cfg.ll)
@@ -135,11 +134,12 @@ def lead_command(
     """The reference robot's command: its lead velocity, unless a failed robot is in the way.
 
     The paper's reference never yields; a failed robot cannot either, so the reference keeps clear of
-    it with the l-l law: the obstacle at the clearance 2D + d, and a point 2(D + d) ahead that moves
-    with the lead speed, which carries the robot past.
+    it with the l-l law: the obstacle at the clearance 2(D + d) + D + delta, and a point 2(D + d) ahead
+    that moves with the lead speed, which carries the robot past.
     """
     v, omega = cfg.lead_velocity
     sup = cfg.supervisor
+    body = sup.body
     x, y, th = pose
     c, s = math.cos(th), math.sin(th)
     avoiding = sup_state.mode == "ll_safe"
@@ -149,19 +149,20 @@ def lead_command(
             continue
         rho = math.hypot(x - p.x, y - p.y)
         closing = -v * (c * (p.x - x) + s * (p.y - y)) / rho if rho > 1e-9 else 0.0
-        limit = sup.unsafe_distance + (sup.release_margin if avoiding and p.id in sup_state.conflicts else 0.0)
+        margin = sup.release_margin if avoiding and p.id in sup_state.conflicts else 0.0
         held = avoiding and p.id in sup_state.conflicts and t - sup_state.since < sup.min_dwell
-        if (rho <= limit or rho + min(0.0, closing) * sup.lookahead <= limit or held) and (
+        ahead_rho = rho + min(0.0, closing) * sup.lookahead
+        if (body.unsafe(rho - margin) or body.unsafe(ahead_rho - margin) or held) and (
             nearest is None or rho < nearest[0]
         ):
             nearest = (rho, p)
     if nearest is None:
         return SupervisorState("lead", since=t), "lead", (v, omega), ""
     obstacle = nearest[1]
-    reach = sup.unsafe_distance
+    reach = body.unsafe_distance
     ahead = LeaderPoint("ahead", x + reach * c, y + reach * s, v * c, v * s)
-    geom = ll_geometry(pose, obstacle.as_leader(), ahead, sup.D)
-    desired = (sup.clearance, reach - sup.D)
+    geom = ll_geometry(pose, obstacle.as_leader(), ahead, body.D)
+    desired = (body.clearance, reach - body.D)
     command = fl_ll(geom, desired, cfg.fl, cfg.ll) if cfg.controller == "fl" else vss_ll(geom, desired, cfg.ll)
     since = sup_state.since if avoiding else t
     return SupervisorState("ll_safe", (obstacle.id,), "", since), "ll_safe", command, f"leading past {obstacle.id}"
@@ -207,16 +208,14 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         v, omega = mode_command(cfg, decision, pose, reference, vr_cmd, theta_integral)
         if mode == "orientation":
             theta_integral += e_theta * cfg.dt
-    suppressed = state.suppressed
     if not (math.isfinite(v) and math.isfinite(omega)):
         # Never pass a non-finite command to the wheels; stop and say so.
-        suppressed += 1
         events.append(Event("nonfinite_command", obs.t, cfg.id, f"mode {mode}: ({v}, {omega}) replaced by (0, 0)"))
         v, omega = 0.0, 0.0
     v, omega = _limit(v, cfg.v_max), _limit(omega, cfg.omega_max)
     if mode != state.mode:
         events.append(Event("mode", obs.t, cfg.id, f"{state.mode} -> {mode}: {reason}"))
-    new_state = AgentState(mode, leaders, sup_state, theta_integral, suppressed, heard)
+    new_state = AgentState(mode, leaders, sup_state, theta_integral, heard)
     command = Command(cfg.id, obs.tick, v, omega, mode)
     broadcast = Broadcast(cfg.id, obs.tick, obs.t, pose[0], pose[1], pose[2], v, omega, cfg.priority, mode, leaders)
     return AgentOutput(new_state, command, broadcast, tuple(events))

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
-from protocol.unicycle import wrap_angle
+from formation.protocol.unicycle import wrap_angle
 
 
 def sat(value: float) -> float:
@@ -18,10 +19,15 @@ def vr_point(x: float, y: float, theta: float, r: float, l: float) -> tuple[floa
     return x - r * s + l * c, y + r * c + l * s
 
 
+def slot_point(x_r: Any, y_r: Any, cos_r: Any, sin_r: Any, r: float, l: float) -> tuple[Any, Any]:
+    """The slot formula, for floats or numpy arrays alike: the reference position and heading (as its
+    cosine and sine) to the point where follower i's VR sits on the reference with theta_i = theta_r."""
+    return x_r + r * sin_r - l * cos_r, y_r - r * cos_r - l * sin_r
+
+
 def desired_slot(x_r: float, y_r: float, theta_r: float, r: float, l: float) -> tuple[float, float]:
     """Where follower i must be for its VR to sit on the reference with theta_i = theta_r (the VRR)."""
-    c, s = math.cos(theta_r), math.sin(theta_r)
-    return x_r + r * s - l * c, y_r - r * c - l * s
+    return slot_point(x_r, y_r, math.cos(theta_r), math.sin(theta_r), r, l)
 
 
 def slot_velocity(

@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from agents.geometry import sat, tracking_error
-from protocol.errors import ControlError
-from protocol.unicycle import wrap_angle
+from formation.agents.geometry import sat, tracking_error
+from formation.protocol.errors import ControlError
+from formation.protocol.unicycle import wrap_angle
 
 Pose = tuple[float, float, float]
 Vec2 = tuple[float, float]

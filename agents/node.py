@@ -6,30 +6,28 @@ observation would come from its own localisation and radio instead of the world 
 
 from __future__ import annotations
 
-import argparse
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
-from agents.agent import AgentState, agent_step
-from deploy.scenario import Scenario
-from protocol.errors import DecodeError
-from protocol.messages import Command, Event, Observation
-from protocol.transport import (
+from formation.agents.agent import AgentConfig, AgentState, agent_step
+from formation.protocol.errors import DecodeError, Interrupted
+from formation.protocol.messages import Command, Event, Observation
+from formation.protocol.stop import STOP
+from formation.protocol.transport import (
     DEFAULT_ENDPOINT,
     LOOPBACK_ANY_PORT,
-    Interrupted,
     ProcessInfo,
+    ZenohOptions,
     await_tokens,
-    fleet_keys,
-    raise_on_signals,
+    open_session,
     report,
     serve_info,
-    zenoh_config,
 )
-from protocol.wire import decode_observation, encode_broadcast, encode_command, encode_event, encode_stamp
+from formation.protocol.wire import decode_observation, encode_broadcast, encode_command, encode_event, encode_stamp
 
 
 class WorldWatchdog(threading.Thread):
@@ -72,57 +70,66 @@ class WorldWatchdog(threading.Thread):
         self.join(1.0)
 
 
-def run_agent(scenario: Scenario, rid: str, args: argparse.Namespace) -> int:
-    cfg = scenario.agent_config(rid)
-    keys = fleet_keys(args)
-    raise_on_signals()
-    zcfg = zenoh_config(args, listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])
-    invalid = skipped = 0
+@dataclass(frozen=True, slots=True)
+class AgentOptions:
+    """How the robot process runs: its network, whom it waits for, and when it gives the world up."""
+
+    zenoh: ZenohOptions
+    await_services: tuple[str, ...] = ()
+    start_timeout: float = 30.0
+    world_timeout: float = 3.0
+
+
+def run_agent(cfg: AgentConfig, options: AgentOptions) -> int:
+    rid = cfg.id
+    keys = options.zenoh.keys
+    invalid = 0
     watchdog = None
-    with zenoh.open(zcfg) as session:
+    with open_session(options.zenoh.config(listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])) as session:
         # One FIFO carries both the observations and the end notice, so the loop blocks in one place.
         inbox = session.declare_subscriber(f"{keys.prefix}/world/{rid}/*", zenoh.handlers.FifoChannel(4096))
-        reliable: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-        pose_pub = session.declare_publisher(keys.pose(rid), **reliable)
-        cmd_pub = session.declare_publisher(keys.cmd(rid), **reliable)
+        blocking: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+        pose_pub = session.declare_publisher(keys.pose(rid), **blocking)
+        cmd_pub = session.declare_publisher(keys.cmd(rid), **blocking)
         info = serve_info(session, keys, ProcessInfo.here(rid, "agent"))
         try:
-            await_tokens(session, {keys.service(name) for name in args.await_service or ()}, args.start_timeout, rid)
+            await_tokens(session, {keys.service(name) for name in options.await_services}, options.start_timeout, rid)
             token = session.liveliness().declare_token(keys.alive(rid))
             state = AgentState()
             obs_key, end_key = keys.obs(rid), keys.end(rid)
-            watchdog = WorldWatchdog(session, keys, rid, cmd_pub, args.world_timeout)
+            watchdog = WorldWatchdog(session, keys, rid, cmd_pub, options.world_timeout)
             watchdog.start()
-            while True:
-                sample = inbox.recv()
-                # Act on the newest observation only: a robot that fell behind (frozen, overloaded) skips
-                # the backlog instead of replaying stale ticks. In lockstep there is never more than one.
-                while (newer := inbox.try_recv()) is not None:
-                    if str(sample.key_expr) == obs_key:
-                        skipped += 1
-                    sample = newer
-                key = str(sample.key_expr)
-                if key != obs_key:
-                    if key == end_key:
-                        break
-                    continue
-                try:
-                    obs = decode_observation(sample.payload.to_bytes())
-                except DecodeError:
-                    invalid += 1
-                    continue
-                if obs.id != rid:
-                    invalid += 1
-                    continue
-                watchdog.heard(obs)
-                out = agent_step(cfg, state, obs)
-                state = out.state
-                stamp = encode_stamp(obs.t)
-                pose_pub.put(encode_broadcast(out.broadcast), attachment=stamp)
-                for event in out.events:
-                    session.put(keys.event(event.kind, rid), encode_event(event), attachment=stamp)
-                # The command goes last: in lockstep the world moves on once it has it.
-                cmd_pub.put(encode_command(out.command), attachment=stamp)
+            with STOP.interruptible():
+                ended = False
+                while not ended:
+                    # Act on the newest valid observation only: a robot that fell behind (frozen, overloaded)
+                    # skips the backlog instead of replaying stale ticks. In lockstep there is never more than one.
+                    obs: Observation | None = None
+                    sample = inbox.recv()
+                    while sample is not None:
+                        key = str(sample.key_expr)
+                        if key == obs_key:
+                            try:
+                                got = decode_observation(sample.payload.to_bytes())
+                                if got.id != rid:
+                                    raise DecodeError(f"observation of {got.id!r} on the key of {rid!r}")
+                                if obs is None or got.tick > obs.tick:
+                                    obs = got
+                            except DecodeError:
+                                invalid += 1
+                        ended = ended or key == end_key
+                        sample = inbox.try_recv()
+                    if obs is None:
+                        continue
+                    watchdog.heard(obs)
+                    out = agent_step(cfg, state, obs)
+                    state = out.state
+                    stamp = encode_stamp(obs.t)
+                    pose_pub.put(encode_broadcast(out.broadcast), attachment=stamp)
+                    for event in out.events:
+                        session.put(keys.event(event.kind, rid), encode_event(event), attachment=stamp)
+                    # The command goes last: in lockstep the world moves on once it has it.
+                    cmd_pub.put(encode_command(out.command), attachment=stamp)
             token.undeclare()
         except Interrupted:
             pass

@@ -9,35 +9,24 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
-from agents.geometry import desired_slot, slot_velocity
-from agents.laws import LeaderPoint, Pose, Vec2
+from formation.agents.geometry import desired_slot, slot_velocity
+from formation.agents.laws import LeaderPoint, Pose, Vec2
+from formation.protocol.body import Body
 
 
 @dataclass(frozen=True, slots=True)
 class SupervisorParams:
-    """Body sizes of 2.3 and the switching thresholds, with hysteresis on every way back."""
+    """The bodies of 2.3 and the switching thresholds, with hysteresis on every way back."""
 
-    D: float = 3.0
-    d: float = 1.0
-    delta: float = 0.3
+    body: Body = field(default_factory=Body)
     orientation_enter: float = math.pi / 2
     orientation_exit: float = math.radians(60.0)
     release_margin: float = 0.5
     lookahead: float = 1.0
     min_dwell: float = 1.0
-
-    @property
-    def unsafe_distance(self) -> float:
-        """(9): a pair is unsafe at rho <= 2(D + d)."""
-        return 2.0 * (self.D + self.d)
-
-    @property
-    def clearance(self) -> float:
-        """2(D + d) + D + delta, the castor distance that (35)-(38) keep from a leader."""
-        return 2.0 * (self.D + self.d) + self.D + self.delta
 
 
 class Peer(NamedTuple):
@@ -134,8 +123,9 @@ def decide(
     is over (the robot may go back to VR tracking only if that does not close in again).
     """
     r, l = offset
-    unsafe = params.unsafe_distance
-    core = unsafe + params.D
+    body = params.body
+    unsafe = body.unsafe_distance
+    core = unsafe + body.D
     x, y = pose[0], pose[1]
 
     # An avoidance mode is kept for at least min_dwell: a heading-dependent VR prediction must not chatter.
@@ -146,7 +136,7 @@ def decide(
         if peer.priority >= priority:
             continue
         rho = math.hypot(x - peer.x, y - peer.y)
-        if rho <= unsafe:
+        if body.unsafe(rho):
             conflicts.append((rho, peer))
             continue
         held = peer.id in state.conflicts
@@ -161,12 +151,12 @@ def decide(
         worst = min(0.0, closing_now)
         # Release needs VR tracking to stay clear by release_margin over the lookahead: hysteresis.
         keep = held and closing < 0.0 and rho + closing * params.lookahead <= unsafe + params.release_margin
-        if rho + worst * params.lookahead <= unsafe or keep:
+        if body.unsafe(rho + worst * params.lookahead) or keep:
             conflicts.append((rho, peer))
     conflicts.sort(key=lambda item: (item[0], item[1].id))
     # Only robots that are really within 2(D + d) make a second conflict: predicted or held ones alone
     # would park the robot in ll_safe between two robots it merely expects to meet.
-    actual = [item for item in conflicts if item[0] <= unsafe]
+    actual = [item for item in conflicts if body.unsafe(item[0])]
     conflict_ids = tuple(peer.id for _, peer in conflicts)
 
     if not conflicts and state.mode != "ll_rear":
@@ -188,7 +178,7 @@ def decide(
             "ll_rear",
             f"slot beyond the line {peer.id}-{reference.id} and {peer.id} near {reference.id}: rear route",
             (peer.as_leader(), target),
-            (params.clearance, params.delta),
+            (body.clearance, body.delta),
         )
 
     def opposite_side(peer: Peer) -> bool:
@@ -200,7 +190,7 @@ def decide(
     if state.mode == "ll_rear" and state.rear_id:
         rear_peer = next((p for p in peers if p.id == state.rear_id), None)
         if rear_peer is not None and (
-            opposite_side(rear_peer) or math.hypot(x - rear_peer.x, y - rear_peer.y) <= unsafe
+            opposite_side(rear_peer) or body.unsafe(math.hypot(x - rear_peer.x, y - rear_peer.y))
         ):
             others = [p for _, p in actual if p.id != rear_peer.id]
             if not others:
@@ -213,7 +203,7 @@ def decide(
             "ll_safe",
             f"unsafe with {first.id} and {second.id}: keep clear of both",
             (first.as_leader(), second.as_leader()),
-            (params.clearance, params.clearance),
+            (body.clearance, body.clearance),
         )
     elif conflicts:
         _, peer = (actual or conflicts)[0]
@@ -222,7 +212,7 @@ def decide(
                 "ll_reference",
                 f"unsafe with the reference {peer.id}",
                 (peer.as_leader(), vrr),
-                (params.clearance, abs(math.hypot(r, l) - core) + params.delta),
+                (body.clearance, abs(math.hypot(r, l) - core) + body.delta),
             )
         elif opposite_side(peer) and math.hypot(peer.x - reference.x, peer.y - reference.y) <= 2.0 * unsafe:
             decision = rear_decision(peer)
@@ -232,7 +222,7 @@ def decide(
                 "ll_follower",
                 f"unsafe with follower {peer.id}",
                 (peer.as_leader(), vrr),
-                (params.clearance, abs(rho_vrr - core) + params.delta),
+                (body.clearance, abs(rho_vrr - core) + body.delta),
             )
     else:
         return _tracking(params, state, e_theta, t)

@@ -13,9 +13,10 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol.errors import DecodeError
-from protocol.messages import MODES, Event, Truth
-from protocol.wire import decode_event, decode_truth
+from formation.protocol.body import Body
+from formation.protocol.errors import DecodeError
+from formation.protocol.messages import MODES, Event, Truth
+from formation.protocol.wire import decode_event, decode_truth
 
 SCENE_TOPIC = "/formation/scene"
 LOG_TOPIC = "/formation/events"
@@ -164,8 +165,7 @@ class SceneBuilder:
     """Turns ground truth into scene updates: bodies (radius D), safety circles (D + d), heading arrows,
     trails and labels with id and mode. Keeps the trails between updates."""
 
-    D: float
-    d: float
+    body: Body
     period: float = SCENE_PERIOD
     trails: dict[str, deque[tuple[float, float]]] = field(default_factory=dict)
     next_time: float = 0.0
@@ -183,12 +183,12 @@ class SceneBuilder:
             rgb = MODE_COLOURS[mode] if live else (0.2, 0.2, 0.2)
             body = {
                 "pose": _pose(x, y, th),
-                "size": {"x": 2 * self.D, "y": 2 * self.D, "z": 0.5},
+                "size": {"x": 2 * self.body.D, "y": 2 * self.body.D, "z": 0.5},
                 "bottom_scale": 1.0,
                 "top_scale": 1.0,
                 "color": _colour(rgb),
             }
-            r = self.D + self.d
+            r = self.body.safety_radius
             ring = {
                 "pose": _pose(x, y, 0.0),
                 "size": {"x": 2 * r, "y": 2 * r, "z": 0.05},
@@ -198,7 +198,7 @@ class SceneBuilder:
             }
             arrow = {
                 "pose": _pose(x, y, th, 0.6),
-                "shaft_length": 1.5 * self.D,
+                "shaft_length": 1.5 * self.body.D,
                 "shaft_diameter": 0.3,
                 "head_length": 0.8,
                 "head_diameter": 0.8,
@@ -216,7 +216,7 @@ class SceneBuilder:
                 "indices": [],
             }
             label = {
-                "pose": _pose(x, y + self.D + 1.5, 0.0, 1.0),
+                "pose": _pose(x, y + self.body.D + 1.5, 0.0, 1.0),
                 "billboard": True,
                 "font_size": 14.0,
                 "scale_invariant": True,
@@ -245,9 +245,9 @@ def log_entry(event: Event) -> bytes:
 class ViewerTap:
     """Feeds the viewer channels of a log from the msgpack samples being written to it."""
 
-    def __init__(self, writer: Any, D: float, d: float) -> None:
+    def __init__(self, writer: Any, body: Body) -> None:
         self.writer = writer
-        self.scene = SceneBuilder(D, d)
+        self.scene = SceneBuilder(body)
         writer.json_channel(SCENE_TOPIC, "foxglove.SceneUpdate", SCENE_SCHEMA)
         writer.json_channel(LOG_TOPIC, "foxglove.Log", LOG_SCHEMA)
 

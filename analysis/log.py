@@ -12,7 +12,7 @@ import gc
 import json
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -26,9 +26,9 @@ from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from protocol.errors import FormationError
-from protocol.messages import Event, Truth
-from protocol.wire import decode_event, decode_truth
+from formation.protocol.errors import FormationError, InputError
+from formation.protocol.messages import Event, Truth
+from formation.protocol.wire import decode_event, decode_truth
 
 PROFILE = "formation"
 LIBRARY = "formation 0.1"
@@ -43,13 +43,39 @@ _TRUNCATED = (McapError, EOFError, ValueError, KeyError, AssertionError, struct.
 """What the mcap readers raise on a file that ends early (its writer was killed or it was cut)."""
 
 
+MAGIC = b"\x89MCAP0\r\n"
+"""The first bytes of every MCAP file."""
+
+
 class LogError(FormationError, OSError):
-    """A log file that cannot be read or written."""
+    """A log file that cannot be written or read (an I/O failure)."""
+
+
+class NotALogError(InputError):
+    """The user named a file that is missing or is not an MCAP log."""
+
+
+def check_log(path: Path) -> None:
+    """Say exactly what is wrong with a path given as a log, before any reader sees it."""
+    try:
+        with open(path, "rb") as stream:
+            head = stream.read(len(MAGIC))
+    except FileNotFoundError:
+        raise NotALogError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise NotALogError(f"{path}: is a directory, not an MCAP file") from None
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read: {exc.strerror}") from None
+    if not MAGIC.startswith(head):  # a prefix is a log being written, not yet flushed past its header
+        raise NotALogError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
 
 @dataclass
 class LogWriter:
-    """Writes samples to an MCAP file, registering one channel per key on first use, flushing on a timer."""
+    """Writes samples to an MCAP file, registering one channel per key on first use, flushing on a timer.
+
+    A context manager: leaving the block, by an error too, finishes the file (summary and footer).
+    """
 
     path: Path
     chunk_size: int = 1 << 20
@@ -59,6 +85,7 @@ class LogWriter:
     _channels: dict[str, int] = field(init=False, default_factory=dict)
     _sequence: dict[int, int] = field(init=False, default_factory=dict)
     _last_flush: float = field(init=False, default=0.0)
+    _finished: bool = field(init=False, default=False)
     messages: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
@@ -70,6 +97,12 @@ class LogWriter:
         self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         self._last_flush = time.monotonic()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
 
     def write(self, key: str, data: bytes, log_time: int, publish_time: int) -> None:
         channel = self._channels.get(key)
@@ -90,15 +123,30 @@ class LogWriter:
         schema_id = self._writer.register_schema(
             name=schema_name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(schema).encode()
         )
+        self.channel(topic, MessageEncoding.JSON, schema_id)
+
+    def schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema_id: int = self._writer.register_schema(name=name, encoding=encoding, data=data)
+        return schema_id
+
+    def channel(self, topic: str, encoding: str, schema_id: int = 0, metadata: dict[str, str] | None = None) -> None:
+        """Register a channel of any encoding (a copied log's); `write` then uses it for `topic`."""
         self._channels[topic] = self._writer.register_channel(
-            topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+            topic=topic, message_encoding=encoding, schema_id=schema_id, metadata=metadata or {}
         )
+
+    def write_record(self, topic: str, data: bytes, log_time: int, publish_time: int, sequence: int) -> None:
+        """A message copied from another log, with its own sequence number."""
+        self._writer.add_message(
+            channel_id=self._channels[topic], log_time=log_time, publish_time=publish_time, data=data, sequence=sequence
+        )
+        self.messages += 1
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name=name, data=values)
 
-    def attach(self, name: str, data: bytes, media_type: str = "application/toml") -> None:
-        now = time.time_ns()
+    def attach(self, name: str, data: bytes, media_type: str = "application/toml", when: int | None = None) -> None:
+        now = time.time_ns() if when is None else when
         self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
 
     def maybe_flush(self) -> None:
@@ -108,17 +156,33 @@ class LogWriter:
             self._last_flush = now
 
     def finish(self) -> None:
-        self._writer.finish()
-        self._stream.close()
+        """Write the summary and footer and close the file; once, however often it is called."""
+        if self._finished:
+            return
+        self._finished = True
+        try:
+            self._writer.finish()
+        finally:
+            self._stream.close()
 
 
-def run_metadata(scenario_source: str, overrides: list[str], controller: str | None, **extra: str) -> dict[str, str]:
+def run_metadata(
+    scenario_source: str,
+    overrides: Sequence[str],
+    controller: str | None,
+    *,
+    fleet: str = "default",
+    clock: str = "",
+    faults: Sequence[str] = (),
+) -> dict[str, str]:
     """The `run` metadata record: what is needed to rebuild the scenario from the log alone."""
     return {
         "scenario_source": scenario_source,
-        "overrides": json.dumps(overrides),
+        "overrides": json.dumps(list(overrides)),
         "controller": controller or "",
-        **extra,
+        "fleet": fleet,
+        "clock": clock,
+        "faults": json.dumps(list(faults)),
     }
 
 
@@ -139,7 +203,10 @@ class RunLog:
     """The world's `world/stats` sample: clock, wall time, latency, missed ticks."""
     events: list[Event] = field(default_factory=list)
     latencies: dict[str, list[float]] = field(default_factory=dict)
-    """Per robot, seconds from an observation's receipt to the receipt of the command for the same tick."""
+    """Per robot, seconds from the world's publishing of an observation to its receipt of the command for
+    the same tick, both on the world's clock (its `world/timing` samples)."""
+    answered: list[tuple[int, str]] = field(default_factory=list)
+    """(tick, robot) of every command the world received during its own tick, from the same samples."""
     unanswered: dict[str, int] = field(default_factory=dict)
     """Per robot, observations in the log with no command for their tick."""
     segments: int = 1
@@ -231,20 +298,20 @@ def _merge(log: RunLog, more: RunLog) -> None:
     log.scenario_text = log.scenario_text or more.scenario_text
     for rid, values in more.latencies.items():
         log.latencies.setdefault(rid, []).extend(values)
+    log.answered += more.answered
     for rid, n in more.unanswered.items():
         log.unanswered[rid] = log.unanswered.get(rid, 0) + n
 
 
 def _read_run(path: Path) -> RunLog:
-    if not path.exists():
-        raise LogError(f"{path}: no such file")
+    check_log(path)
     complete = has_summary(path)
     truths: dict[int, Truth] = {}
     counts: dict[str, int] = {}
     log = RunLog(path, [], {}, {}, None, counts, complete)
-    observed: dict[str, dict[int, int]] = {}
-    commanded: dict[str, dict[int, int]] = {}
-    roles: dict[int, tuple[str, str, dict[int, int] | None]] = {}
+    observed: dict[str, set[int]] = {}
+    commanded: dict[str, set[int]] = {}
+    roles: dict[int, tuple[str, str, set[int] | None]] = {}
     for record in records(path, complete):
         if type(record) is tuple:
             channel, message = record[1], record[2]
@@ -254,7 +321,7 @@ def _read_run(path: Path) -> RunLog:
             topic, kind, times = role
             counts[topic] = counts.get(topic, 0) + 1
             if times is not None:
-                times[message.publish_time] = message.log_time
+                times.add(message.publish_time)
             elif kind == "truth":
                 try:
                     truth = decode_truth(message.data)
@@ -269,6 +336,8 @@ def _read_run(path: Path) -> RunLog:
                     log.invalid += 1
             elif kind == "stats":
                 log.stats = _plain_map(message.data)
+            elif kind == "timing" and not _timing(log, message.data):
+                log.invalid += 1
         elif isinstance(record, Metadata):
             if record.name == RUN_METADATA:
                 log.run = dict(record.metadata)
@@ -278,25 +347,40 @@ def _read_run(path: Path) -> RunLog:
             log.scenario_text = record.data.decode("utf-8", errors="replace")
     log.truths = [truths[k] for k in sorted(truths)]
     for rid, obs_times in observed.items():
-        cmd_times = commanded.get(rid, {})
-        log.latencies[rid] = [(cmd_times[t] - lt) / 1e9 for t, lt in obs_times.items() if t in cmd_times]
-        log.unanswered[rid] = sum(1 for t in obs_times if t not in cmd_times)
+        log.unanswered[rid] = len(obs_times - commanded.get(rid, set()))
     return log
 
 
 def _role(
-    topic: str, observed: dict[str, dict[int, int]], commanded: dict[str, dict[int, int]]
-) -> tuple[str, str, dict[int, int] | None]:
-    """What a channel carries, worked out once per channel: (topic, kind, the timing table it feeds)."""
+    topic: str, observed: dict[str, set[int]], commanded: dict[str, set[int]]
+) -> tuple[str, str, set[int] | None]:
+    """What a channel carries, worked out once per channel: (topic, kind, the set of ticks it feeds)."""
     parts = topic.split("/")
     if len(parts) == 5 and parts[0] == "formation" and parts[4] in ("obs", "cmd"):
         table = observed if parts[4] == "obs" else commanded
-        return topic, parts[4], table.setdefault(parts[3], {})
+        return topic, parts[4], table.setdefault(parts[3], set())
     if len(parts) >= 4 and parts[0] == "formation" and parts[2] == "event":
         return topic, "event", None
-    if len(parts) == 4 and parts[0] == "formation" and parts[2] == "world" and parts[3] in ("truth", "stats"):
+    if len(parts) == 4 and parts[0] == "formation" and parts[2] == "world" and parts[3] in ("truth", "stats", "timing"):
         return topic, parts[3], None
     return topic, "", None
+
+
+def _timing(log: RunLog, data: bytes) -> bool:
+    """Add a `world/timing` sample's answers and latencies; False if it is not a valid one."""
+    doc = _plain_map(data)
+    if doc is None or doc.get("type") != "timing":
+        return False
+    ticks, robots, values = doc.get("tick"), doc.get("robot"), doc.get("latency")
+    if not (isinstance(ticks, list) and isinstance(robots, list) and isinstance(values, list)):
+        return False
+    if not len(ticks) == len(robots) == len(values):
+        return False
+    for tick, rid, value in zip(ticks, robots, values, strict=True):
+        if isinstance(tick, int) and isinstance(rid, str) and isinstance(value, float) and 0.0 <= value < 1e6:
+            log.latencies.setdefault(rid, []).append(value)
+            log.answered.append((tick, rid))
+    return True
 
 
 def _plain_map(data: bytes) -> dict[str, Any] | None:
@@ -313,40 +397,30 @@ def repair(source: str | Path, target: str | Path) -> tuple[int, bool]:
     Returns the number of messages copied and whether `source` was already complete.
     """
     source, target = Path(source), Path(target)
-    if not source.exists():
-        raise LogError(f"{source}: no such file")
+    check_log(source)
     if source.resolve() == target.resolve():
-        raise LogError(f"{target}: must differ from the file being repaired")
+        raise NotALogError(f"{target}: must differ from the file being repaired")
     complete = has_summary(source)
-    copied = 0
-    with open(target, "wb") as stream:
-        writer = Writer(stream, compression=CompressionType.ZSTD)
-        writer.start(profile=PROFILE, library=LIBRARY)
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
+    schemas: dict[int, int] = {}
+    channels: set[int] = set()
+    with LogWriter(target) as writer:
         for record in records(source, complete):
             if type(record) is tuple:
                 schema, channel, message = record
                 if channel.id not in channels:
+                    channels.add(channel.id)
                     schema_id = 0
                     if schema is not None:
                         if schema.id not in schemas:
-                            schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                            schemas[schema.id] = writer.schema(schema.name, schema.encoding, schema.data)
                         schema_id = schemas[schema.id]
-                    channels[channel.id] = writer.register_channel(
-                        channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
-                    )
-                writer.add_message(
-                    channel_id=channels[channel.id],
-                    log_time=message.log_time,
-                    data=message.data,
-                    publish_time=message.publish_time,
-                    sequence=message.sequence,
+                    writer.channel(channel.topic, channel.message_encoding, schema_id, dict(channel.metadata))
+                writer.write_record(
+                    channel.topic, message.data, message.log_time, message.publish_time, message.sequence
                 )
-                copied += 1
             elif isinstance(record, Metadata):
-                writer.add_metadata(record.name, dict(record.metadata))
+                writer.metadata(record.name, dict(record.metadata))
             elif isinstance(record, Attachment):
-                writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
-        writer.finish()
+                writer.attach(record.name, record.data, record.media_type, record.log_time)
+        copied = writer.messages
     return copied, complete

@@ -7,14 +7,20 @@ robot reported for that tick, and which robot was the reference.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
-from protocol.messages import MODES, Truth
+from formation.agents.geometry import slot_point
+from formation.protocol.body import Body
+from formation.protocol.messages import MODES, Truth
+from formation.protocol.unicycle import wrap_angle
+
+if TYPE_CHECKING:
+    from formation.deploy.scenario import Scenario
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -79,22 +85,12 @@ class Trajectory:
 
 @dataclass(frozen=True, slots=True)
 class MetricParams:
-    D: float
-    d: float
+    body: Body
     tolerance: float
 
-    @property
-    def contact_distance(self) -> float:
-        return 2.0 * self.D
-
-    @property
-    def unsafe_distance(self) -> float:
-        return 2.0 * (self.D + self.d)
-
-
-def wrap(angles: FloatArray) -> FloatArray:
-    wrapped: FloatArray = (angles + np.pi) % (2.0 * np.pi) - np.pi
-    return wrapped
+    @classmethod
+    def of(cls, scenario: Scenario) -> MetricParams:
+        return cls(scenario.body, scenario.run.tolerance)
 
 
 def slot_errors(traj: Trajectory, rid: str) -> tuple[FloatArray, FloatArray]:
@@ -104,12 +100,10 @@ def slot_errors(traj: Trajectory, rid: str) -> tuple[FloatArray, FloatArray]:
     ref = traj.poses[rows, traj.reference]
     own = traj.poses[:, i]
     r, l = traj.offsets[rid]
-    c, s = np.cos(ref[:, 2]), np.sin(ref[:, 2])
-    slot_x = ref[:, 0] + r * s - l * c
-    slot_y = ref[:, 1] - r * c - l * s
+    slot_x, slot_y = slot_point(ref[:, 0], ref[:, 1], np.cos(ref[:, 2]), np.sin(ref[:, 2]), r, l)
     error = np.hypot(own[:, 0] - slot_x, own[:, 1] - slot_y)
     delta = ref - own
-    delta[:, 2] = wrap(delta[:, 2])
+    delta[:, 2] = wrap_angle(delta[:, 2])
     return delta, error
 
 
@@ -124,23 +118,46 @@ def pair_distances(poses: FloatArray) -> tuple[FloatArray, list[tuple[int, int]]
     return dist, pairs
 
 
-def entries(dist: FloatArray, limit: float) -> IntArray:
-    """(tick, pair) of each time a pair came closer than `limit` (already closer at the first tick counts)."""
-    inside = dist < limit
-    found: IntArray = np.argwhere(np.vstack([inside[:1], inside[1:] & ~inside[:-1]]))
+def entries(dist: FloatArray, inside: Callable[[FloatArray], npt.NDArray[np.bool_]]) -> IntArray:
+    """(tick, pair) of each time a pair entered a region (`body.unsafe`, `body.contact`); a pair already
+    inside at the first tick counts."""
+    now = inside(dist)
+    found: IntArray = np.argwhere(np.vstack([now[:1], now[1:] & ~now[:-1]]))
     return found
 
 
-def _stats(values: FloatArray) -> dict[str, float]:
-    if values.size == 0:
-        return {"mean": math.nan, "amplitude": math.nan}
-    return {"mean": float(values.mean()), "amplitude": float(values.max() - values.min())}
+AXES = ("dx", "dy", "dtheta")
+
+
+def window_rows(traj: Trajectory, window: tuple[float, float] | None) -> npt.NDArray[np.bool_]:
+    """The ticks of the steady-state window (default: the second half of the run)."""
+    times = traj.times
+    duration = float(times[-1] + traj.dt) if len(times) else 0.0
+    lo, hi = window if window is not None else (duration / 2.0, duration)
+    rows: npt.NDArray[np.bool_] = (times >= lo - 1e-9) & (times <= hi + 1e-9)
+    return rows
+
+
+def steady_stats(traj: Trajectory, rid: str, window: tuple[float, float] | None) -> dict[str, dict[str, float]]:
+    """Section 5.2's quantities for follower rid: per axis (dx, dy, dtheta) the mean and the peak-to-peak
+    amplitude over the window, skipping the ticks where rid was itself the reference."""
+    delta, _ = slot_errors(traj, rid)
+    rows = window_rows(traj, window) & (traj.reference != traj.ids.index(rid))
+    out = {}
+    for a, axis in enumerate(AXES):
+        values = delta[rows, a]
+        out[axis] = (
+            {"mean": float(values.mean()), "amplitude": float(values.max() - values.min())}
+            if values.size
+            else {"mean": math.nan, "amplitude": math.nan}
+        )
+    return out
 
 
 def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float] | None = None) -> dict[str, Any]:
-    """The metric fields of the summary document (see README, "The summary document")."""
+    """The metric fields of the summary document (docs/scenarios.md, "The summary document")."""
     times = traj.times
-    duration = float(times[-1] + traj.dt) if len(times) else 0.0
+    body = params.body
     dist, pairs = pair_distances(traj.poses)
     out: dict[str, Any] = {}
     if pairs:
@@ -150,14 +167,12 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
         out["min_separation"] = float(dist[tick, pair])
         out["min_separation_pair"] = sorted([traj.ids[i], traj.ids[j]])
         out["min_separation_time"] = float(times[tick])
-        out["contacts"] = len(entries(dist, params.contact_distance))
-        out["unsafe_time"] = float((dist <= params.unsafe_distance).any(axis=1).sum() * traj.dt)
+        out["contacts"] = len(entries(dist, body.contact))
+        out["unsafe_time"] = float(body.unsafe(dist).any(axis=1).sum() * traj.dt)
     else:
         out.update(
             min_separation=math.inf, min_separation_pair=[], min_separation_time=0.0, contacts=0, unsafe_time=0.0
         )
-    lo, hi = window if window is not None else (duration / 2.0, duration)
-    in_window = (times >= lo - 1e-9) & (times <= hi + 1e-9)
     robots: dict[str, Any] = {}
     steady: dict[str, Any] = {}
     converged = True
@@ -180,23 +195,38 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
         if rid in traj.offsets and k == final_reference:
             entry["status"] = "reference"
         elif rid in traj.offsets:
-            follower_rows = traj.reference != k
-            delta, error = slot_errors(traj, rid)
+            _, error = slot_errors(traj, rid)
             final = float(error[-1])
             entry["final_error"] = final
             if final <= params.tolerance:
-                bad = np.flatnonzero((error > params.tolerance) | ~follower_rows)
+                bad = np.flatnonzero((error > params.tolerance) | (traj.reference == k))
                 entry["settling_time"] = float(times[bad[-1] + 1]) if bad.size else float(times[0])
             elif rid not in traj.failed:
                 converged = False
-            sel = in_window & follower_rows
-            steady[rid] = {
-                "dx": _stats(delta[sel, 0]),
-                "dy": _stats(delta[sel, 1]),
-                "dtheta": _stats(delta[sel, 2]),
-            }
+            steady[rid] = steady_stats(traj, rid, window)
         robots[rid] = entry
     out["converged"] = converged
     out["robots"] = robots
     out["steady"] = steady
     return out
+
+
+def controller_label(scenario: Scenario) -> str:
+    kinds = sorted({r.controller for r in scenario.followers})
+    return kinds[0] if len(kinds) == 1 else "mixed"
+
+
+def summary_document(
+    scenario: Scenario, traj: Trajectory, wall_time: float, window: tuple[float, float] | None = None
+) -> dict[str, Any]:
+    """The summary of a run, as `formation simulate`, `run` and `analyze` print it."""
+    doc: dict[str, Any] = {
+        "scenario": scenario.name,
+        "duration": scenario.run.duration,
+        "dt": scenario.run.dt,
+        "controller": controller_label(scenario),
+        "ticks": len(traj.ticks),
+        "wall_time": wall_time,
+    }
+    doc.update(summarize(traj, MetricParams.of(scenario), window))
+    return doc

@@ -21,10 +21,11 @@ import numpy as np
 from matplotlib.collections import LineCollection
 from matplotlib.patches import Circle, Patch
 
-from analysis.foxglove import MODE_COLOURS
-from analysis.metrics import Trajectory, pair_distances, slot_errors
-from analysis.progress import Progress
-from protocol.messages import MODES
+from formation.analysis.foxglove import MODE_COLOURS
+from formation.analysis.metrics import Trajectory, pair_distances, slot_errors
+from formation.analysis.progress import Progress
+from formation.protocol.body import Body
+from formation.protocol.messages import MODES
 
 SNAPSHOTS = 5
 COLOURS = np.array([MODE_COLOURS[m] for m in MODES])
@@ -35,7 +36,7 @@ def _legend(ax: Any, codes: np.ndarray) -> None:
     ax.legend(handles=[Patch(color=COLOURS[c], label=MODES[c]) for c in used], loc="best", fontsize=8)
 
 
-def trajectories(traj: Trajectory, D: float, d: float, out: Path, title: str) -> Path:
+def trajectories(traj: Trajectory, body: Body, out: Path, title: str) -> Path:
     fig, ax = plt.subplots(figsize=(10, 6))
     n = len(traj.ticks)
     snaps = np.linspace(0, n - 1, SNAPSHOTS).round().astype(int)
@@ -45,9 +46,9 @@ def trajectories(traj: Trajectory, D: float, d: float, out: Path, title: str) ->
         ax.add_collection(LineCollection(list(segments), colors=COLOURS[traj.modes[:-1, k]], linewidths=1.5))
         for s in snaps:
             x, y, th = traj.poses[s, k]
-            ax.add_patch(Circle((x, y), D, fill=False, lw=1.0, color="black"))
-            ax.add_patch(Circle((x, y), D + d, fill=False, lw=0.7, ls="--", color="grey"))
-            ax.arrow(x, y, D * np.cos(th), D * np.sin(th), head_width=0.6, color="black", lw=0.8)
+            ax.add_patch(Circle((x, y), body.D, fill=False, lw=1.0, color="black"))
+            ax.add_patch(Circle((x, y), body.safety_radius, fill=False, lw=0.7, ls="--", color="grey"))
+            ax.arrow(x, y, body.D * np.cos(th), body.D * np.sin(th), head_width=0.6, color="black", lw=0.8)
         x0, y0 = traj.poses[0, k, :2]
         ax.annotate(rid, (x0, y0), xytext=(4, 4), textcoords="offset points", fontsize=9)
     ax.autoscale()
@@ -83,13 +84,14 @@ def errors(runs: list[tuple[str, Trajectory]], window: tuple[float, float] | Non
     return _save(fig, out / "errors.png")
 
 
-def distances(traj: Trajectory, D: float, d: float, out: Path) -> Path:
+def distances(traj: Trajectory, body: Body, out: Path) -> Path:
     dist, pairs = pair_distances(traj.poses)
     fig, ax = plt.subplots(figsize=(10, 4))
     for p, (i, j) in enumerate(pairs):
         ax.plot(traj.times, dist[:, p], lw=1.0, label=f"{traj.ids[i]}-{traj.ids[j]}")
-    ax.axhline(2 * D, color="red", lw=1.0, ls="--", label=f"2D = {2 * D:g} m (contact)")
-    ax.axhline(2 * (D + d), color="orange", lw=1.0, ls="--", label=f"2(D + d) = {2 * (D + d):g} m (unsafe)")
+    contact, unsafe = body.contact_distance, body.unsafe_distance
+    ax.axhline(contact, color="red", lw=1.0, ls="--", label=f"2D = {contact:g} m (contact below)")
+    ax.axhline(unsafe, color="orange", lw=1.0, ls="--", label=f"2(D + d) = {unsafe:g} m (unsafe at and below)")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("distance (m)")
     ax.set_yscale("log")
@@ -114,19 +116,19 @@ def modes(traj: Trajectory, out: Path) -> Path:
     return _save(fig, out / "modes.png")
 
 
-def animation(traj: Trajectory, D: float, out: Path, frames: int = 120) -> Path:
+def animation(traj: Trajectory, body: Body, out: Path, frames: int = 120) -> Path:
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     fig, ax = plt.subplots(figsize=(8, 5))
     xy = traj.poses[:, :, :2]
-    pad = 3 * D
+    pad = 3 * body.D
     ax.set_xlim(xy[..., 0].min() - pad, xy[..., 0].max() + pad)
     ax.set_ylim(xy[..., 1].min() - pad, xy[..., 1].max() + pad)
     ax.set_aspect("equal")
     picks = np.linspace(0, len(traj.ticks) - 1, frames).round().astype(int)
-    bodies = [Circle((0.0, 0.0), D, color="grey") for _ in traj.ids]
-    for body in bodies:
-        ax.add_patch(body)
+    discs = [Circle((0.0, 0.0), body.D, color="grey") for _ in traj.ids]
+    for disc in discs:
+        ax.add_patch(disc)
     trails = [ax.plot([], [], lw=1.0)[0] for _ in traj.ids]
     label = ax.set_title("")
     progress = Progress("gif", frames)
@@ -134,12 +136,12 @@ def animation(traj: Trajectory, D: float, out: Path, frames: int = 120) -> Path:
     def draw(f: int) -> list[Any]:
         s = picks[f]
         for k in range(len(traj.ids)):
-            bodies[k].center = tuple(xy[s, k])
-            bodies[k].set_color(COLOURS[traj.modes[s, k]])
+            discs[k].center = tuple(xy[s, k])
+            discs[k].set_color(COLOURS[traj.modes[s, k]])
             trails[k].set_data(xy[: s + 1, k, 0], xy[: s + 1, k, 1])
         label.set_text(f"t = {traj.times[s]:.1f} s")
         progress.advance()
-        return [*bodies, *trails, label]
+        return [*discs, *trails, label]
 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)
     path = out / "formation.gif"

@@ -12,18 +12,29 @@ from typing import Any
 
 import numpy as np
 
-from analysis.log import RunLog, read_run
-from analysis.metrics import MetricParams, Trajectory, entries, pair_distances
-from protocol.errors import FormationError, ScenarioError
+from formation.agents.geometry import slot_point
+from formation.analysis.log import RunLog, read_run
+from formation.analysis.metrics import (
+    AXES,
+    MetricParams,
+    Trajectory,
+    entries,
+    pair_distances,
+    steady_stats,
+    summary_document,
+    window_rows,
+)
+from formation.protocol.errors import InputError, ScenarioError
+from formation.protocol.stats import percentiles
 
 
-class IncompleteLogError(FormationError, ValueError):
+class IncompleteLogError(InputError):
     """A log without what a tool needs (no ground truth, no scenario)."""
 
 
 def scenario_from_log(log: RunLog, extra_overrides: tuple[str, ...] | list[str] = ()) -> Any:
     """The scenario of a run, rebuilt from the scenario text and settings the log carries."""
-    from deploy.scenario import scenario_from_text
+    from formation.deploy.scenario import scenario_from_text
 
     if log.scenario_text is None:
         raise IncompleteLogError(f"{log.path}: the log carries no scenario (attachment scenario.toml)")
@@ -45,7 +56,7 @@ def trajectory(log: RunLog, scenario: Any) -> Trajectory:
 
 def mode_timeline(traj: Trajectory) -> dict[str, list[dict[str, Any]]]:
     """Per robot, the runs of equal mode: [{mode, from, to}] with times in seconds (to = end of last tick)."""
-    from protocol.messages import MODES
+    from formation.protocol.messages import MODES
 
     times = traj.times
     end = float(times[-1] + traj.dt)
@@ -62,12 +73,12 @@ def mode_timeline(traj: Trajectory) -> dict[str, list[dict[str, Any]]]:
 
 def proximity_entries(traj: Trajectory, params: MetricParams) -> list[dict[str, Any]]:
     """Each time a pair came within 2(D + d) (unsafe) or 2D (contact), with both robots' modes then."""
-    from protocol.messages import MODES
+    from formation.protocol.messages import MODES
 
     dist, pairs = pair_distances(traj.poses)
     events = []
-    for level, limit in (("contact", params.contact_distance), ("unsafe", params.unsafe_distance)):
-        for tick, p in entries(dist, limit):
+    for level, inside in (("contact", params.body.contact), ("unsafe", params.body.unsafe)):
+        for tick, p in entries(dist, inside):
             i, j = pairs[p]
             a, b = traj.ids[i], traj.ids[j]
             events.append(
@@ -82,23 +93,14 @@ def proximity_entries(traj: Trajectory, params: MetricParams) -> list[dict[str, 
     return sorted(events, key=lambda e: (e["time"], e["kind"]))
 
 
-def _percentiles(values: list[float]) -> dict[str, float | None]:
-    if not values:
-        return {"p50": None, "p99": None}
-    arr = np.asarray(values)
-    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
-
-
 def summary_from_log(
     scenario: Any, log: RunLog, window: tuple[float, float] | None = None, traj: Trajectory | None = None
 ) -> dict[str, Any]:
     """The summary document of `formation simulate`, computed from a recording (plus the scenario); realtime
     runs add the world's latency and missed-tick counts."""
-    from deploy.simulate import build_summary
-
     stats = log.stats or {}
     traj = traj if traj is not None else trajectory(log, scenario)
-    doc = build_summary(scenario, traj, float(stats.get("wall_time", 0.0)), window)
+    doc = summary_document(scenario, traj, float(stats.get("wall_time", 0.0)), window)
     if stats.get("clock") == "realtime":
         latency = stats.get("latency") or {}
         doc["latency"] = {"p50": latency.get("p50"), "p99": latency.get("p99")}
@@ -127,39 +129,27 @@ def analyze(path: str | Path, window: tuple[float, float] | None = None) -> dict
     }
     doc["channels"] = {topic: {"messages": n} for topic, n in sorted(log.counts.items(), key=lambda item: item[0])}
     doc["links"] = {
-        rid: {"unanswered_observations": log.unanswered.get(rid, 0), "latency": _percentiles(log.latencies[rid])}
-        for rid in sorted(log.latencies)
+        rid: {"unanswered_observations": log.unanswered.get(rid, 0), "latency": percentiles(log.latencies.get(rid, []))}
+        for rid in sorted(set(log.unanswered) | set(log.latencies))
     }
     doc["modes"] = mode_timeline(traj)
-    doc["events"] = proximity_entries(traj, scenario.metric_params)
+    doc["events"] = proximity_entries(traj, MetricParams.of(scenario))
     return doc
 
 
-AXES = ("dx", "dy", "dtheta")
-
-
 def steady_state(traj: Trajectory, window: tuple[float, float] | None) -> dict[str, dict[str, dict[str, float]]]:
-    """Per follower and axis: mean and peak-to-peak amplitude in the window, and the ideal value (the slot
-    offset turned by the reference heading, averaged over the window): Section 5.2's quantities."""
-    from analysis.metrics import slot_errors
-
-    t = traj.times
-    lo, hi = window if window is not None else (float(t[-1] + traj.dt) / 2.0, float(t[-1] + traj.dt))
-    sel = (t >= lo - 1e-9) & (t <= hi + 1e-9) & (traj.reference != -1)
-    ref_theta = traj.poses[np.arange(len(t)), traj.reference, 2][sel]
+    """Per follower and axis: `steady_stats` (the summary's steady-state means and amplitudes) plus the ideal
+    value, the slot offset turned by the reference heading, averaged over the same ticks."""
     out: dict[str, dict[str, dict[str, float]]] = {}
+    rows = np.arange(len(traj.ticks))
     for rid, (r, l) in traj.offsets.items():
-        delta, _ = slot_errors(traj, rid)
-        c, s = np.cos(ref_theta), np.sin(ref_theta)
-        ideal = {"dx": float(np.mean(l * c - r * s)), "dy": float(np.mean(r * c + l * s)), "dtheta": 0.0}
-        out[rid] = {}
-        for a, axis in enumerate(AXES):
-            values = delta[sel, a]
-            out[rid][axis] = {
-                "mean": float(values.mean()) if values.size else float("nan"),
-                "amplitude": float(values.max() - values.min()) if values.size else float("nan"),
-                "ideal": ideal[axis],
-            }
+        sel = window_rows(traj, window) & (traj.reference != traj.ids.index(rid))
+        ref_theta = traj.poses[rows, traj.reference, 2][sel]
+        # The slot relative to the reference: dx = x_r - x_slot, dy = y_r - y_slot.
+        sx, sy = slot_point(0.0, 0.0, np.cos(ref_theta), np.sin(ref_theta), r, l)
+        ideal = {"dx": -float(np.mean(sx)), "dy": -float(np.mean(sy)), "dtheta": 0.0}
+        stats = steady_stats(traj, rid, window)
+        out[rid] = {axis: {**stats[axis], "ideal": ideal[axis]} for axis in AXES}
     return out
 
 

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from agents.agent import AgentState, agent_step
-from analysis.log import has_summary, read_run, records, segments
-from analysis.report import scenario_from_log
-from protocol.errors import DecodeError
-from protocol.messages import Broadcast, Command, Observation
-from protocol.wire import decode_broadcast, decode_command, decode_observation
+from formation.agents.agent import AgentState, agent_step
+from formation.analysis.log import has_summary, read_run, records, segments
+from formation.analysis.report import scenario_from_log
+from formation.protocol.errors import DecodeError
+from formation.protocol.messages import Broadcast, Command, Observation
+from formation.protocol.wire import decode_broadcast, decode_command, decode_observation
 
 COMMAND_FIELDS = ("v", "omega", "mode")
 BROADCAST_FIELDS = ("x", "y", "theta", "v", "omega", "priority", "mode", "leaders")

@@ -41,15 +41,15 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--log", help="use this log instead of writing one")
     args = parser.parse_args()
-    from analysis.report import analyze
-    from deploy.scenario import bundled
+    from formation.analysis.report import analyze
+    from formation.deploy.scenario import bundled
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(args.log) if args.log else Path(tmp) / "swarm30.mcap"
         if not args.log:
             started = time.perf_counter()
             subprocess.run(
-                [sys.executable, "-m", "deploy.cli", "simulate", str(bundled("swarm30")), "--set",
+                [sys.executable, "-m", "formation.deploy.cli", "simulate", str(bundled("swarm30")), "--set",
                  f"run.duration={args.duration}", "--out", str(path)],
                 check=True, capture_output=True,
             )  # fmt: skip

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from deploy.scenario import bundled, load_scenario
-from deploy.simulate import simulate
+from formation.deploy.scenario import bundled, load_scenario
+from formation.deploy.simulate import simulate
 
 
 def draw_poses(
@@ -41,7 +41,7 @@ def trial(args: tuple[str, int, int, float, list[str]]) -> dict[str, Any]:
     formation, index, seed, duration, extra = args
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(index + 1)[index])
     base = load_scenario(bundled(formation))
-    gap = 2 * (base.supervisor.D + base.supervisor.d)
+    gap = base.body.unsafe_distance
     poses = draw_poses(rng, len(base.followers), [tuple(base.leader.pose[:2])], gap)  # type: ignore[list-item]
     overrides = (
         [f"run.duration={duration}"]

@@ -40,7 +40,7 @@ def where_ticks_go(log: Path, dt: float) -> tuple[dict[str, int], np.ndarray]:
     spacing of the world's ticks (log times of its ground truth), which shows its own stalls and catch-ups."""
     from mcap.reader import make_reader
 
-    from analysis.log import read_run
+    from formation.analysis.log import read_run
 
     run = read_run(log)
     slow = {rid: int(sum(1 for s in lat if s > dt)) for rid, lat in sorted(run.latencies.items())}
@@ -53,12 +53,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--duration", type=float, default=30.0)
     args = parser.parse_args()
-    from deploy.scenario import bundled
+    from formation.deploy.scenario import bundled
 
     with tempfile.TemporaryDirectory() as tmp:
         done = subprocess.run(
             [
-                sys.executable, "-m", "deploy.cli", "run", str(bundled("column")), "--clock", "realtime",
+                sys.executable, "-m", "formation.deploy.cli", "run", str(bundled("column")), "--clock", "realtime",
                 "--json", "--quiet", "--set", f"run.duration={args.duration}", "--out", f"{tmp}/rt.mcap",
             ],
             check=True, capture_output=True, text=True,

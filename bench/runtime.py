@@ -26,14 +26,9 @@ OBS, POSE, CMD, TRUTH = 330, 140, 68, 245
 
 
 def _cfg(listen: str | None = None, connect: str | None = None) -> Any:
-    import zenoh
+    from formation.protocol.transport import LOOPBACK_ANY_PORT, ZenohOptions
 
-    c = zenoh.Config()
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps([listen or "tcp/127.0.0.1:0"]))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps([connect]))
-    return c
+    return ZenohOptions(listen=(listen or LOOPBACK_ANY_PORT,), connect=(connect,) if connect else ()).config()
 
 
 def robot(endpoint: str, rid: str) -> None:
@@ -44,7 +39,7 @@ def robot(endpoint: str, rid: str) -> None:
         block = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
         pose = s.declare_publisher(f"bare/robot/{rid}/pose", **block)
         cmd = s.declare_publisher(f"bare/robot/{rid}/cmd", **block)
-        from protocol.transport import await_tokens
+        from formation.protocol.transport import await_tokens
 
         await_tokens(s, {"bare/service/recorder"}, 30.0, rid)
         token = s.liveliness().declare_token(f"bare/alive/{rid}")
@@ -61,7 +56,7 @@ def robot(endpoint: str, rid: str) -> None:
 def recorder(endpoint: str, out: str) -> None:
     import zenoh
 
-    from analysis.log import LogWriter
+    from formation.analysis.log import LogWriter
 
     writer = LogWriter(Path(out))
     with zenoh.open(_cfg(connect=endpoint)) as s:
@@ -85,7 +80,7 @@ def recorder(endpoint: str, out: str) -> None:
 def hub(n: int, ticks: int) -> float:
     import zenoh
 
-    from protocol.transport import await_tokens, free_port
+    from formation.protocol.transport import await_tokens, free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ids = [f"r{i}" for i in range(n)]
@@ -123,13 +118,13 @@ def hub(n: int, ticks: int) -> float:
 
 def runtime(duration: float) -> tuple[float, float]:
     """(ticks/s of the world's loop, end-to-end seconds) of `formation run column.toml` in lockstep."""
-    from deploy.scenario import bundled
+    from formation.deploy.scenario import bundled
 
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
         done = subprocess.run(
             [
-                sys.executable, "-m", "deploy.cli", "run", str(bundled("column")), "--json", "--quiet",
+                sys.executable, "-m", "formation.deploy.cli", "run", str(bundled("column")), "--json", "--quiet",
                 "--out", f"{tmp}/run.mcap", "--set", f"run.duration={duration}",
             ],
             check=True, capture_output=True, text=True,

@@ -14,9 +14,9 @@ import subprocess
 import sys
 import time
 
-from deploy.scenario import bundled, load_scenario
-from deploy.simulate import initial_state, simulate
-from world.model import integrate
+from formation.deploy.scenario import bundled, load_scenario
+from formation.deploy.simulate import simulate
+from formation.world.model import integrate
 
 
 def main() -> int:
@@ -27,15 +27,18 @@ def main() -> int:
     walls = []
     for _ in range(args.repeat):
         started = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", str(path)], check=True, capture_output=True)
+        subprocess.run(
+            [sys.executable, "-m", "formation.deploy.cli", "simulate", str(path)], check=True, capture_output=True
+        )
         walls.append(time.perf_counter() - started)
     sc = load_scenario(path)
     sim = min(simulate(sc).wall_time for _ in range(args.repeat))
-    world = sc.world_params()
-    commands = {r.id: (2.5, 0.01) for r in sc.robots}
+    config = sc.world_config()
+    world = config.params
+    commands = [(2.5, 0.01)] * len(sc.robots)
     bare = []
     for _ in range(args.repeat):
-        state = initial_state(sc)
+        state = config.initial_state()
         started = time.perf_counter()
         for _ in range(sc.run.ticks):
             state = integrate(world, state, commands)

@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 from collections.abc import Sequence
 from typing import Any
 
-from protocol.errors import FormationError, ScenarioError
+from formation.protocol.errors import FormationError, ScenarioError
+from formation.protocol.stop import STOP, follow_parent
 
 
 def _window(values: Sequence[float] | None) -> tuple[float, float] | None:
@@ -70,19 +72,28 @@ def _print_summary(doc: dict[str, Any], as_json: bool) -> None:
 
 
 def _scenario_path(args: argparse.Namespace) -> str:
-    from deploy.scenario import bundled
+    """The scenario argument: a file, or the name of a bundled scenario (default: column)."""
+    from pathlib import Path
 
-    return str(args.scenario if args.scenario is not None else bundled("column"))
+    from formation.deploy.scenario import bundled, bundled_names
+
+    name = args.scenario if args.scenario is not None else "column"
+    if not Path(name).exists() and name in bundled_names():
+        return str(bundled(name))
+    return str(name)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from deploy.scenario import load_scenario
-    from deploy.simulate import simulate
+    from formation.deploy.scenario import load_scenario
+    from formation.deploy.simulate import simulate
+    from formation.world.faults import refuse_process_faults
 
     window = _window(args.window)
     path = _scenario_path(args)
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
-    result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
+    refuse_process_faults(scenario.faults, "simulate")
+    with STOP.interruptible():
+        result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
     _print_summary(result.summary(window), args.json)
     return 0
 
@@ -91,46 +102,38 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
     import time
     from pathlib import Path
 
-    from analysis.foxglove import ViewerTap
-    from analysis.log import RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
-    from deploy.simulate import simulate
-    from protocol.keys import FleetKeys
-    from protocol.wire import encode_map
-    from world.model import LinkStats
+    from formation.analysis.foxglove import ViewerTap
+    from formation.analysis.log import RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
+    from formation.deploy.simulate import simulate
+    from formation.protocol.keys import FleetKeys
+    from formation.protocol.wire import encode_map
+    from formation.world.model import LinkStats
 
-    writer = LogWriter(Path(args.out))
-    writer.attach(SCENARIO_ATTACHMENT, Path(path).read_bytes())
-    metadata = run_metadata(
-        path,
-        list(args.set or ()),
-        args.controller,
-        fleet="default",
-        clock="simulate",
-        faults=json.dumps(args.fault or []),
-    )
-    writer.metadata(RUN_METADATA, metadata)
-    tap = ViewerTap(writer, scenario.supervisor.D, scenario.supervisor.d)
-    keys = FleetKeys()
+    with LogWriter(Path(args.out)) as writer:
+        writer.attach(SCENARIO_ATTACHMENT, Path(path).read_bytes())
+        metadata = run_metadata(
+            path, list(args.set or ()), args.controller, fleet="default", clock="simulate", faults=args.fault or ()
+        )
+        writer.metadata(RUN_METADATA, metadata)
+        tap = ViewerTap(writer, scenario.body)
+        keys = FleetKeys()
 
-    def sink(key: str, data: bytes, t: float) -> None:
-        now = time.time_ns()
-        writer.write(key, data, now, round(t * 1e9))
-        tap.feed(key, data, now)
+        def sink(key: str, data: bytes, t: float) -> None:
+            now = time.time_ns()
+            writer.write(key, data, now, round(t * 1e9))
+            tap.feed(key, data, now)
 
-    try:
         result = simulate(scenario, sink, keys)
         stats = LinkStats("simulate", scenario.run.ticks, result.wall_time).as_map()
         writer.write(keys.stats, encode_map("stats", stats), time.time_ns(), round(scenario.run.duration * 1e9))
         return result
-    finally:
-        writer.finish()
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from deploy.launch import Launch, default_log_path, run_launch
-    from deploy.scenario import load_scenario
+    from formation.deploy.launch import Launch, default_log_path, run_launch
+    from formation.deploy.scenario import load_scenario
 
     window = _window(args.window)
     path = _scenario_path(args)
@@ -154,38 +157,62 @@ def _cmd_run(args: argparse.Namespace) -> int:
     failures = launch.failed_children()
     if failures:
         print(f"formation: error: process failed: {', '.join(failures)}", file=sys.stderr)
-    if launch.interrupted:
-        print(f"formation: interrupted by {launch.interrupted}; log: {out}", file=sys.stderr)
+    if STOP:
+        print(f"formation: interrupted by {STOP.reason}; log: {out}", file=sys.stderr)
     elif not args.json:
         print(f"log: {out}")
     return code
 
 
 def _cmd_agent(args: argparse.Namespace) -> int:
-    from agents.node import run_agent
-    from deploy.scenario import load_scenario
+    from formation.agents.node import AgentOptions, run_agent
+    from formation.deploy.scenario import load_scenario
+    from formation.protocol.transport import ZenohOptions
 
-    scenario = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
-    scenario.robot(args.id)
-    return run_agent(scenario, args.id, args)
+    scenario = load_scenario(args.scenario, args.set or (), args.controller)
+    options = AgentOptions(
+        ZenohOptions.from_args(args), tuple(args.await_service or ()), args.start_timeout, args.world_timeout
+    )
+    return run_agent(scenario.agent_config(args.id), options)
 
 
 def _cmd_world(args: argparse.Namespace) -> int:
-    from deploy.scenario import load_scenario
-    from world.node import run_world
+    from formation.deploy.scenario import load_scenario
+    from formation.protocol.transport import ZenohOptions
+    from formation.world.faults import refuse_process_faults
+    from formation.world.node import WorldOptions, run_world
 
-    scenario = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
-    return run_world(scenario, args)
+    scenario = load_scenario(args.scenario, args.set or (), None, args.fault or ())
+    # Process faults of the scenario file are the launcher's; given here by flag they could do nothing.
+    refuse_process_faults(scenario.faults[len(scenario.faults) - len(args.fault or ()) :], "world")
+    options = WorldOptions(
+        ZenohOptions.from_args(args),
+        args.clock,
+        tuple(args.await_service or ()),
+        args.start_timeout,
+        args.command_timeout,
+    )
+    return run_world(scenario.world_config(), options)
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    from deploy.record import run_recorder
+    from pathlib import Path
 
+    from formation.analysis.log import run_metadata
+    from formation.deploy.record import RecordConfig, run_recorder
+    from formation.protocol.transport import ZenohOptions
+
+    text, body = None, None
     if args.scenario is not None:
-        from deploy.scenario import load_scenario
+        from formation.deploy.scenario import load_scenario
 
-        load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
-    return run_recorder(args)
+        body = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ()).body
+        text = Path(args.scenario).read_bytes()
+    metadata = run_metadata(
+        args.scenario or "", list(args.set or ()), args.controller, fleet=args.fleet, clock=args.clock,
+        faults=args.fault or (),
+    )  # fmt: skip
+    return run_recorder(RecordConfig(Path(args.out), text, metadata, body), ZenohOptions.from_args(args))
 
 
 def _ms(seconds: float | None) -> str:
@@ -202,7 +229,8 @@ def format_analysis(doc: dict[str, Any]) -> str:
     lines += ["", f"{'channel':<44}{'messages':>10}"]
     lines += [f"{topic:<44}{c['messages']:>10}" for topic, c in doc["channels"].items()]
     if doc["links"]:
-        lines += ["", f"{'robot':<8}{'no cmd':>8}{'latency p50':>14}{'p99':>10}  (observation -> command, log times)"]
+        header = f"{'robot':<8}{'no cmd':>8}{'latency p50':>14}{'p99':>10}"
+        lines += ["", header + "  (observation published -> command received, on the world's clock)"]
         for rid, link in doc["links"].items():
             p50, p99 = link["latency"]["p50"], link["latency"]["p99"]
             lines.append(f"{rid:<8}{link['unanswered_observations']:>8}{_ms(p50):>14}{_ms(p99):>10}")
@@ -220,7 +248,7 @@ def format_analysis(doc: dict[str, Any]) -> str:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
-    from analysis.report import analyze
+    from formation.analysis.report import analyze
 
     doc = analyze(args.log, _window(args.window))
     if doc["log"]["warning"]:
@@ -232,9 +260,9 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from analysis import plot
-    from analysis.log import read_run
-    from analysis.report import scenario_from_log, trajectory
+    from formation.analysis import plot
+    from formation.analysis.log import read_run
+    from formation.analysis.report import scenario_from_log, trajectory
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -244,24 +272,23 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         scenario = scenario_from_log(log)
         runs.append((Path(path).stem, trajectory(log, scenario), scenario))
     name, traj, scenario = runs[0]
-    D, d = scenario.supervisor.D, scenario.supervisor.d
     if args.until is not None:
         traj = traj.until(args.until)
     written = [
-        plot.trajectories(traj, D, d, out, f"{scenario.name} ({name})"),
+        plot.trajectories(traj, scenario.body, out, f"{scenario.name} ({name})"),
         plot.errors([(n, t) for n, t, _ in runs], _window(args.window), out),
-        plot.distances(traj, D, d, out),
+        plot.distances(traj, scenario.body, out),
         plot.modes(traj, out),
     ]
     if args.gif:
-        written.append(plot.animation(traj, D, out))
+        written.append(plot.animation(traj, scenario.body, out))
     for path in written:
         print(path)
     return 0
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from analysis.report import compare
+    from formation.analysis.report import compare
 
     doc = compare(args.a, args.b, _window(args.window))
     if args.json:
@@ -283,7 +310,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from analysis.verify import verify
+    from formation.analysis.verify import verify
 
     verdict = verify(args.log, args.set or ())
     checked = ", ".join(f"{rid} {n}" for rid, n in verdict.robots.items())
@@ -299,7 +326,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_repair(args: argparse.Namespace) -> int:
-    from analysis.log import repair
+    from formation.analysis.log import repair
 
     copied, complete = repair(args.log, args.output)
     state = "was already complete" if complete else "was unfinished"
@@ -308,7 +335,7 @@ def _cmd_repair(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from analysis.export import export_foxglove
+    from formation.analysis.export import export_foxglove
 
     if not args.foxglove:
         raise ScenarioError("export", "--foxglove", "is the only export format; pass it")
@@ -320,11 +347,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_replay(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from analysis.replay import replay
+    from formation.analysis.replay import replay
+    from formation.protocol.transport import ZenohOptions
 
     if not args.speed > 0:
         raise ScenarioError("--speed", "X", f"must be > 0, got {args.speed:g}")
-    n = replay(Path(args.log), args.speed, args)
+    options = ZenohOptions.from_args(args)
+    n = replay(Path(args.log), args.speed, options, args.fleet, args.warmup)
     print(f"replay: published {n} samples")
     return 0
 
@@ -332,8 +361,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from deploy.scenario import load_scenario
-    from deploy.sweep import heatmap, parse_axis, sweep
+    from formation.deploy.scenario import load_scenario
+    from formation.deploy.sweep import heatmap, parse_axis, sweep
+    from formation.world.faults import refuse_process_faults
 
     axes = [parse_axis(v) for v in args.vary]
     if not 1 <= len(axes) <= 2:
@@ -341,8 +371,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise ScenarioError("--trials", "N", f"must be at least 1, got {args.trials}")
     path = _scenario_path(args)
-    load_scenario(path, args.set or ())
-    doc = sweep(path, axes, args.trials, args.set or ())
+    refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
+    with STOP.interruptible():
+        doc = sweep(path, axes, args.trials, args.set or ())
     png = heatmap(doc, axes, Path(args.out))
     if args.json:
         print(json.dumps(_jsonable({**doc, "heatmap": str(png)})))
@@ -356,48 +387,85 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parents() -> dict[str, argparse.ArgumentParser]:
+    """Option groups shared by several commands, with their choices taken from the code's own constants."""
+    from formation.agents.agent import CONTROLLERS
+    from formation.protocol.messages import CLOCKS
+    from formation.protocol.transport import add_zenoh_flags
+    from formation.world.faults import KINDS
+
+    def parent() -> argparse.ArgumentParser:
+        return argparse.ArgumentParser(add_help=False)
+
+    edits = parent()
+    edits.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
+    controller = parent()
+    controller.add_argument("--controller", choices=CONTROLLERS, help="use this law family for every follower")
+    faults = parent()
+    faults.add_argument(
+        "--fault", action="append", metavar="'KIND key=value ...'", help=f"add a fault: {', '.join(KINDS)}"
+    )
+    summary = parent()
+    summary.add_argument("--json", action="store_true", help="print one JSON document")
+    summary.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
+    clock = parent()
+    clock.add_argument("--clock", choices=CLOCKS, default=CLOCKS[0], help=f"world clock ({CLOCKS[0]})")
+    start = parent()
+    start.add_argument(
+        "--await",
+        dest="await_service",
+        action="append",
+        choices=("recorder",),
+        metavar="SERVICE",
+        help="wait for this service (recorder) to be up before starting",
+    )
+    start.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the others (30)")
+    zenoh = parent()
+    add_zenoh_flags(zenoh)
+    scenario_file = parent()
+    scenario_file.add_argument("scenario", nargs="?", help="scenario TOML file (default: the bundled column scenario)")
+    return {
+        "edits": edits, "controller": controller, "faults": faults, "summary": summary, "clock": clock,
+        "start": start, "zenoh": zenoh, "scenario": scenario_file,
+    }  # fmt: skip
+    # (argparse shares a parent's actions with every parser built from it: build_parser asks for a fresh set
+    # per command, so that one command's set_defaults cannot change another's defaults.)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    sim = sub.add_parser("simulate", help="run a scenario in this process and print its summary")
-    sim.add_argument("scenario", nargs="?", help="scenario TOML file (default: the bundled column scenario)")
-    sim.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
-    sim.add_argument("--json", action="store_true", help="print the summary as one JSON document")
-    sim.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
-    sim.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
+
+    def command(name: str, help: str, *parents: str) -> argparse.ArgumentParser:
+        fresh = _parents()
+        return sub.add_parser(name, help=help, parents=[fresh[p] for p in parents])
+
+    sim = command(
+        "simulate", "run a scenario in this process and print its summary",
+        "scenario", "controller", "summary", "edits", "faults",
+    )  # fmt: skip
     sim.add_argument("--out", metavar="FILE.mcap", help="also write the run's messages to an MCAP log")
-    sim.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a channel fault")
     sim.set_defaults(handler=_cmd_simulate)
 
-    from protocol.transport import add_zenoh_flags
-
-    run = sub.add_parser("run", help="launch recorder, world and one process per robot; print the summary")
-    run.add_argument("scenario", nargs="?", help="scenario TOML file (default: the bundled column scenario)")
-    run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="world clock (lockstep)")
+    run = command(
+        "run", "launch recorder, world and one process per robot; print the summary",
+        "scenario", "clock", "controller", "summary", "edits", "faults",
+    )  # fmt: skip
     run.add_argument("--listen", metavar="ENDPOINT", help="the world's endpoint (default: a free loopback port)")
     run.add_argument("--out", metavar="FILE.mcap", help="log file (default: runs/<timestamp>.mcap)")
-    run.add_argument("--json", action="store_true", help="print the summary as one JSON document")
-    run.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
-    run.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
-    run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
     run.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
     run.add_argument("--quiet", action="store_true", help="no live progress line")
-    run.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a fault (repeatable)")
     run.set_defaults(handler=_cmd_run)
 
-    swp = sub.add_parser("sweep", help="contact-free and converged rates over a grid of channel faults")
-    swp.add_argument("scenario", nargs="?", help="scenario TOML file (default: the bundled column scenario)")
+    swp = command("sweep", "contact-free and converged rates over a grid of channel faults", "scenario", "edits")
     swp.add_argument("--vary", action="append", required=True, metavar="KIND.KEY=V1,V2,...", help="a grid axis")
     swp.add_argument("--trials", type=int, default=5, help="seeds per grid point (5)")
-    swp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
     swp.add_argument("--out", default="sweep.png", metavar="PNG", help="heatmap file (sweep.png)")
-    swp.add_argument("--json", action="store_true")
+    swp.add_argument("--json", action="store_true", help="print one JSON document")
     swp.set_defaults(handler=_cmd_sweep)
 
-    ana = sub.add_parser("analyze", help="the summary document of a run from its log, plus channels, modes, events")
+    ana = command("analyze", "the summary document of a run from its log, plus channels, modes, events", "summary")
     ana.add_argument("log", help="MCAP log of a run")
-    ana.add_argument("--json", action="store_true", help="print one JSON document")
-    ana.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
     ana.set_defaults(handler=_cmd_analyze)
 
     plo = sub.add_parser("plot", help="write the PNGs of a run (and overlay a second log)")
@@ -409,16 +477,13 @@ def build_parser() -> argparse.ArgumentParser:
     plo.add_argument("--until", type=float, metavar="T", help="draw paths, distances and modes up to T (s)")
     plo.set_defaults(handler=_cmd_plot)
 
-    cmp_ = sub.add_parser("compare", help="Section 5.2's robustness comparison of two logs")
+    cmp_ = command("compare", "Section 5.2's robustness comparison of two logs", "summary")
     cmp_.add_argument("a")
     cmp_.add_argument("b")
-    cmp_.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="steady-state window (s)")
-    cmp_.add_argument("--json", action="store_true")
     cmp_.set_defaults(handler=_cmd_compare)
 
-    ver = sub.add_parser("verify", help="re-run every robot's controller on its recorded observations")
+    ver = command("verify", "re-run every robot's controller on its recorded observations", "edits")
     ver.add_argument("log")
-    ver.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key first")
     ver.set_defaults(handler=_cmd_verify)
 
     rep = sub.add_parser("repair", help="write a finished copy of an unfinished (crashed) log")
@@ -428,70 +493,56 @@ def build_parser() -> argparse.ArgumentParser:
 
     exp = sub.add_parser("export", help="add viewer channels (foxglove.SceneUpdate, foxglove.Log) to a log")
     exp.add_argument("log")
-    exp.add_argument("--foxglove", action="store_true", help="json channels for Foxglove and Lichtblick")
+    exp.add_argument("--foxglove", action="store_true", required=True, help="json channels for Foxglove/Lichtblick")
     exp.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
     exp.set_defaults(handler=_cmd_export)
 
-    rpl = sub.add_parser("replay", help="re-publish a log's samples on their keys, with their timing scaled")
+    rpl = command("replay", "re-publish a log's samples on their keys, with their timing scaled", "zenoh")
     rpl.add_argument("log")
     rpl.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
     rpl.add_argument("--warmup", type=float, default=0.5, help="seconds to let subscribers connect first")
-    add_zenoh_flags(rpl)
-    rpl.set_defaults(handler=_cmd_replay)
+    rpl.set_defaults(handler=_cmd_replay, fleet=None)
 
-    for name, handler, text in (
-        ("agent", _cmd_agent, "run one robot: observations in, command and broadcast out"),
-        ("world", _cmd_world, "run the world: physics, channel model, ground truth"),
-        ("record", _cmd_record, "record every sample of the fleet to MCAP"),
-    ):
-        p = sub.add_parser(name, help=text)
-        if name == "agent":
-            p.add_argument("--id", required=True, help="the robot's id in the scenario")
-            p.add_argument(
-                "--world-timeout", type=float, default=3.0, help="seconds without observations before stopping"
-            )
-        if name == "record":
-            p.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
-            p.add_argument("--scenario", help="scenario file to attach to the log")
-            p.add_argument("--clock", default="", help="the world's clock, noted in the log's metadata")
-        else:
-            p.add_argument("--scenario", required=True, help="scenario TOML file")
-            p.add_argument(
-                "--await",
-                dest="await_service",
-                action="append",
-                metavar="SERVICE",
-                help="wait for this service (recorder) to be up before starting",
-            )
-            p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the others")
-        if name == "world":
-            p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep", help="lockstep")
-            p.add_argument(
-                "--command-timeout", type=float, default=2.0, help="seconds without a command before a robot is failed"
-            )
-        p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a dotted scenario key")
-        p.add_argument("--controller", choices=("vss", "fl"), help="use this law family for every follower")
-        p.add_argument("--fault", action="append", metavar="'KIND key=value ...'", help="add a fault")
-        add_zenoh_flags(p)
-        p.set_defaults(handler=handler)
+    agent = command("agent", "run one robot: observations in, command and broadcast out", "edits", "controller",
+                    "start", "zenoh")  # fmt: skip
+    agent.add_argument("--id", required=True, help="the robot's id in the scenario")
+    agent.add_argument("--scenario", required=True, help="scenario TOML file")
+    agent.add_argument("--world-timeout", type=float, default=3.0, help="seconds without observations before v = 0")
+    agent.set_defaults(handler=_cmd_agent)
+
+    world = command("world", "run the world: physics, channel model, ground truth", "edits", "faults", "clock",
+                    "start", "zenoh")  # fmt: skip
+    world.add_argument("--scenario", required=True, help="scenario TOML file")
+    world.add_argument(
+        "--command-timeout", type=float, default=2.0, help="seconds without a command before a robot is failed"
+    )
+    world.set_defaults(handler=_cmd_world)
+
+    rec = command("record", "record every sample of the fleet to MCAP", "edits", "controller", "faults", "zenoh")
+    rec.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
+    rec.add_argument("--scenario", help="scenario file to attach to the log")
+    rec.add_argument("--clock", default="", help="the world's clock, noted in the log's metadata")
+    rec.set_defaults(handler=_cmd_record)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    STOP.install()
     parser = build_parser()
     args = parser.parse_args(argv)
+    # Started by `formation run`: end with it. The recorder is asked to finish its file, the rest just stop.
+    follow_parent(signal.SIGTERM if args.command == "record" else signal.SIGKILL)
     try:
         code: int = args.handler(args)
     except FormationError as exc:
-        print(f"formation: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+        said = f"interrupted by {exc}" if exc.exit_code == 130 else f"error: {exc}"
+        print(f"formation: {said}", file=sys.stderr)
+        return exc.exit_code
     except BrokenPipeError:
         # The reader went away (formation simulate | head): not an error of ours.
         sys.stderr.close()
         return 0
-    return code
+    return 130 if STOP else code
 
 
 if __name__ == "__main__":

@@ -1,34 +1,42 @@
 """`formation run`: the recorder, the world and one process per robot, launched and shut down together.
 
-Children are started with subprocess (Zenoh is not fork-safe), each in its own session so that a
-terminal's Ctrl-C reaches only the launcher, which then stops them in order: robots and world first,
-the recorder last so that it records until the end and finishes its file.
+Children are started with subprocess (Zenoh is not fork-safe) as `python -E -P -m formation.deploy.cli`,
+so that neither the current directory nor PYTHON* variables can replace a project module, each in its own
+session so that a terminal's Ctrl-C reaches only the launcher, which then stops them in order: robots and
+world first, the recorder last so that it records until the end and finishes its file. Each child also
+asks the kernel to end it when the launcher dies, even by SIGKILL.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime
+import os
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from analysis.log import read_run, segment_path
-from analysis.report import summary_from_log
-from deploy.scenario import Scenario
-from protocol.transport import free_port
-from world.faults import Fault
+from formation.analysis.log import read_run, segment_path
+from formation.analysis.report import summary_from_log
+from formation.deploy.scenario import Scenario
+from formation.protocol.stop import PARENT_ENV, STOP
+from formation.protocol.transport import LOOPBACK_ANY_PORT, ZenohOptions, free_port
+from formation.world.faults import Fault
 
 WORLD_LOSS_GRACE = 5.0
 """Seconds the run goes on after the world was killed, so that the robots' reaction is recorded."""
-STOP_TIMEOUT = 10.0
-"""Seconds a child gets to exit by itself, and again after SIGTERM, before SIGKILL."""
+END_WAIT = 5.0
+"""Seconds the children get, after the world finished its run, to exit by themselves."""
+TERM_WAIT = 3.0
+"""Seconds a child gets to exit after SIGTERM, before SIGKILL."""
+CHILD = (sys.executable, "-E", "-P", "-m", "formation.deploy.cli")
+"""How every child is started: no PYTHONPATH, no current directory on sys.path."""
 
 
 def default_log_path() -> Path:
@@ -48,48 +56,57 @@ class Launch:
     fleet: str = "default"
     progress: bool = False
     children: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
-    interrupted: str = ""
     injected: set[subprocess.Popen[bytes]] = field(default_factory=set)
     """Processes the fault plan killed: their exit is not a failure of the run."""
+    stopped: set[subprocess.Popen[bytes]] = field(default_factory=set)
+    """Processes the launcher stopped itself (SIGTERM, SIGKILL): their exit is not a failure either."""
     segments: int = 0
-    _endpoint: str = ""
+    endpoint: str = ""
 
-    def _common(self) -> list[str]:
+    def _scenario_args(self, *, controller: bool, faults: Iterable[str]) -> list[str]:
         args = ["--scenario", self.scenario_path, "--fleet", self.fleet]
         for item in self.overrides:
             args += ["--set", item]
-        if self.controller:
+        if controller and self.controller:
             args += ["--controller", self.controller]
-        for spec in self.fault_specs:
+        for spec in faults:
             args += ["--fault", spec]
         return args
 
     def _spawn(self, name: str, argv: list[str]) -> None:
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}
         self.children[name] = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *argv], stdin=subprocess.DEVNULL, start_new_session=True
+            [*CHILD, *argv], stdin=subprocess.DEVNULL, start_new_session=True, env=env
         )
 
     def start(self) -> str:
-        self._endpoint = endpoint = self.listen or f"tcp/127.0.0.1:{free_port()}"
+        """Start the recorder, the world and every robot; returns the world's endpoint."""
+        self.endpoint = self.listen or f"tcp/127.0.0.1:{free_port()}"
         self._spawn_recorder(self.out)
-        common = self._common()
-        self._spawn("world", ["world", "--clock", self.clock, "--listen", endpoint, "--await", "recorder", *common])
+        channel = [spec for spec, f in zip(self.fault_specs, self._fault_plan(), strict=True) if f.is_channel]
+        world = ["world", "--clock", self.clock, "--listen", self.endpoint, "--await", "recorder"]
+        self._spawn("world", [*world, *self._scenario_args(controller=False, faults=channel)])
         for rid in self.scenario.ids:
             self._spawn_agent(rid)
-        return endpoint
+        return self.endpoint
+
+    def _fault_plan(self) -> tuple[Fault, ...]:
+        """The faults given by --fault: the last ones of the scenario's plan."""
+        return self.scenario.faults[len(self.scenario.faults) - len(self.fault_specs) :]
 
     def _spawn_recorder(self, out: Path) -> None:
-        recorder = ["record", "--out", str(out), "--clock", self.clock, "--connect", self._endpoint]
-        self._spawn("recorder", [*recorder, *self._common()])
+        recorder = ["record", "--out", str(out), "--clock", self.clock, "--connect", self.endpoint]
+        self._spawn("recorder", [*recorder, *self._scenario_args(controller=True, faults=self.fault_specs)])
 
     def _spawn_agent(self, rid: str) -> None:
-        self._spawn(rid, ["agent", "--id", rid, "--connect", self._endpoint, "--await", "recorder", *self._common()])
+        agent = ["agent", "--id", rid, "--connect", self.endpoint, "--await", "recorder"]
+        self._spawn(rid, [*agent, *self._scenario_args(controller=True, faults=())])
 
     def failed_children(self) -> list[str]:
         return [
             f"{name} (exit {p.returncode})"
             for name, p in self.children.items()
-            if p.returncode not in (None, 0) and p not in self.injected
+            if p.returncode not in (None, 0) and p not in self.injected and p not in self.stopped
         ]
 
     def wait(self, monitor: Monitor | None = None, poll: float = 0.05) -> bool:
@@ -99,7 +116,7 @@ class Launch:
         wall_resume: list[tuple[float, Fault]] = []
         world_lost_at = None
         while True:
-            if self.interrupted:
+            if STOP:
                 return False
             for p in self.children.values():
                 p.poll()
@@ -161,25 +178,33 @@ class Launch:
             self._signal(target, signal.SIGSTOP)
         monitor.event("fault", target if fault.kind not in ("world-loss", "recorder-loss") else "", fault.describe())
 
-    def stop(self, graceful: bool) -> None:
-        """Stop every child: robots and world first, the recorder last. Nothing is left running."""
-        order = [name for name in self.children if name != "recorder"] + ["recorder"]
-        for name in order:
-            p = self.children[name]
+    def stop(self) -> None:
+        """Stop every child, robots and world first and the recorder last; nothing is left running.
+
+        After a normal end the children exit by themselves (the world's end notice); otherwise (a signal, a
+        failed child, a lost world) they are sent SIGTERM at once, and SIGKILL if that does not do.
+        """
+        ended = self.children["world"].returncode == 0
+        self._end([p for name, p in self.children.items() if name != "recorder"], END_WAIT if ended else 0.0)
+        self._end([self.children["recorder"]], END_WAIT if ended else 0.0)
+
+    def _end(self, procs: list[subprocess.Popen[bytes]], wait: float) -> None:
+        for p in procs:
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGCONT)  # a frozen child cannot act on SIGTERM
-            if p.poll() is None and not graceful:
-                p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(STOP_TIMEOUT)
-            except subprocess.TimeoutExpired:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(STOP_TIMEOUT)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+        for sig, patience in ((None, wait), (signal.SIGTERM, TERM_WAIT), (signal.SIGKILL, TERM_WAIT)):
+            running = [p for p in procs if p.poll() is None]
+            if not running:
+                return
+            for p in running:
+                if sig is not None:
+                    self.stopped.add(p)
+                    with contextlib.suppress(ProcessLookupError):
+                        p.send_signal(sig)
+            deadline = time.monotonic() + patience
+            while time.monotonic() < deadline and any(p.poll() is None for p in running):
+                time.sleep(0.02)
 
 
 class Monitor(threading.Thread):
@@ -193,35 +218,27 @@ class Monitor(threading.Thread):
         self.t = -1.0
         self.reference = ""
         self.stopping = threading.Event()
-        self.ready = threading.Event()
         self.outbox: list[tuple[str, str, str]] = []
 
     def event(self, kind: str, robot: str, detail: str) -> None:
         self.outbox.append((kind, robot, detail))
 
     def run(self) -> None:
-        import json
-
         import zenoh
 
-        from protocol.keys import FleetKeys
-        from protocol.messages import Event
-        from protocol.wire import decode_truth, encode_event, encode_stamp
+        from formation.protocol.messages import Event
+        from formation.protocol.wire import decode_truth, encode_event, encode_stamp
 
-        keys = FleetKeys(self.fleet)
-        cfg = zenoh.Config()
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        cfg.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
-        cfg.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+        options = ZenohOptions(connect=(self.endpoint,), listen=(LOOPBACK_ANY_PORT,), fleet=self.fleet)
+        keys = options.keys
         priorities = self.scenario.priorities
         total = self.scenario.run.ticks * self.scenario.run.dt
 
         def keep(sample: Any) -> None:
             self.latest = sample.payload.to_bytes()
 
-        with zenoh.open(cfg) as session:
+        with zenoh.open(options.config()) as session:
             sub = session.declare_subscriber(keys.truth, keep)
-            self.ready.set()
             while not self.stopping.wait(0.02):
                 while self.outbox:
                     kind, robot, detail = self.outbox.pop(0)
@@ -252,37 +269,22 @@ class Monitor(threading.Thread):
 
 def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tuple[int, dict[str, Any] | None]:
     """Run everything to the end; returns the exit code and the summary (None if there is no log)."""
-
-    def on_signal(signum: int, frame: object) -> None:
-        launch.interrupted = signal.Signals(signum).name
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    progress = None
+    monitor = None
     try:
         endpoint = launch.start()
         if launch.progress or launch.scenario.process_faults:
-            progress = Monitor(endpoint, launch.scenario, launch.fleet, launch.progress)
-            progress.start()
-        finished = launch.wait(progress)
-        if progress is not None:
-            progress.close()
-            progress = None
-        launch.stop(graceful=finished)
+            monitor = Monitor(endpoint, launch.scenario, launch.fleet, launch.progress)
+            monitor.start()
+        finished = launch.wait(monitor)
     finally:
-        if progress is not None:
-            progress.close()
-        for p in launch.children.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    failures = launch.failed_children()
+        if monitor is not None:
+            monitor.close()
+        launch.stop()
     summary = None
     if launch.out.exists():
         log = read_run(launch.out)
         if log.truths:
             summary = summary_from_log(launch.scenario, log, window)
-    if launch.interrupted:
+    if STOP:
         return 130, summary
-    return (1 if failures or not finished else 0), summary
+    return (1 if launch.failed_children() or not finished else 0), summary

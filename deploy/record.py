@@ -3,90 +3,86 @@
 One channel per key, msgpack encoding; log_time is the wall time of receipt, publish_time the simulated
 time carried in the sample's attachment (the receipt time for samples without one). The scenario text
 is attached and the roster of processes (pid, host) becomes metadata. The file is flushed every
-FLUSH_INTERVAL seconds, so a killed recorder loses at most that much.
+FLUSH_INTERVAL seconds, so a killed recorder loses at most that much; a stopped one finishes its file.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import signal
-import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import zenoh
 
-from analysis.foxglove import ViewerTap
-from analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, run_metadata
-from deploy.scenario import load_scenario
-from protocol.transport import DEFAULT_ENDPOINT, LOOPBACK_ANY_PORT, ProcessInfo, fleet_keys, serve_info, zenoh_config
-from protocol.wire import decode_stamp
+from formation.analysis.foxglove import ViewerTap
+from formation.analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter
+from formation.protocol.body import Body
+from formation.protocol.stop import STOP
+from formation.protocol.transport import (
+    DEFAULT_ENDPOINT,
+    LOOPBACK_ANY_PORT,
+    ProcessInfo,
+    ZenohOptions,
+    open_session,
+    serve_info,
+)
+from formation.protocol.wire import decode_stamp
 
 IDLE_SLEEP = 0.001
 END_GRACE = 0.5
 """Seconds the recorder keeps listening after the world's end event, for samples still in flight."""
 
 
-def run_recorder(args: argparse.Namespace) -> int:
-    keys = fleet_keys(args)
-    stopping = threading.Event()
+@dataclass(frozen=True, slots=True)
+class RecordConfig:
+    """What the recorder writes besides the samples: where, the scenario text, the run's settings."""
 
-    def on_signal(signum: int, frame: object) -> None:
-        stopping.set()
+    out: Path
+    scenario_text: bytes | None = None
+    run: dict[str, str] = field(default_factory=dict)
+    body: Body | None = None
+    """With a body, the viewer channels (foxglove.SceneUpdate, foxglove.Log) are written live too."""
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    writer = LogWriter(Path(args.out))
-    tap = None
-    if args.scenario:
-        writer.attach(SCENARIO_ATTACHMENT, Path(args.scenario).read_bytes())
-        scenario = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ())
-        tap = ViewerTap(writer, scenario.supervisor.D, scenario.supervisor.d)
-    writer.metadata(
-        RUN_METADATA,
-        run_metadata(
-            args.scenario or "",
-            list(args.set or ()),
-            args.controller,
-            fleet=keys.fleet,
-            clock=args.clock,
-            faults=json.dumps(args.fault or []),
-        ),
-    )
+
+def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
+    keys = options.keys
     roster: dict[str, Any] = {}
     end_key = keys.event("end")
-    try:
-        zcfg = zenoh_config(args, listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])
-        with zenoh.open(zcfg) as session:
-            # A FIFO drained by this thread: no Python callback (and no GIL hand-off) per sample.
-            sub = session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(1 << 18))
-            info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
-            token = session.liveliness().declare_token(keys.service("recorder"))
-            ending_at = None
-            while not stopping.is_set():
-                sample = sub.try_recv()
-                if sample is None:
-                    writer.maybe_flush()
-                    if ending_at is not None and time.monotonic() > ending_at:
-                        break
-                    time.sleep(IDLE_SLEEP)
-                    continue
-                key = _write(writer, sample, tap)
-                if key == keys.roster:
-                    roster = _roster(sample.payload.to_bytes())
-                elif key == end_key and ending_at is None:
-                    ending_at = time.monotonic() + END_GRACE
-            token.undeclare()
-            info.undeclare()
-            while (sample := sub.try_recv()) is not None:  # what arrived before we stopped listening
-                _write(writer, sample, tap)
-            sub.undeclare()
-    finally:
-        writer.metadata(PROCESS_METADATA, {name: json.dumps(entry) for name, entry in roster.items()})
-        writer.finish()
+    with LogWriter(config.out) as writer:
+        if config.scenario_text is not None:
+            writer.attach(SCENARIO_ATTACHMENT, config.scenario_text)
+        writer.metadata(RUN_METADATA, config.run)
+        tap = ViewerTap(writer, config.body) if config.body is not None else None
+        try:
+            with open_session(options.config(listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])) as session:
+                # A FIFO drained by this thread: no Python callback (and no GIL hand-off) per sample.
+                sub = session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(1 << 18))
+                info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
+                token = session.liveliness().declare_token(keys.service("recorder"))
+                ending_at = None
+                while not STOP:
+                    sample = sub.try_recv()
+                    if sample is None:
+                        writer.maybe_flush()
+                        if ending_at is not None and time.monotonic() > ending_at:
+                            break
+                        time.sleep(IDLE_SLEEP)
+                        continue
+                    key = _write(writer, sample, tap)
+                    if key == keys.roster:
+                        roster = _roster(sample.payload.to_bytes()) or roster
+                    elif key == end_key and ending_at is None:
+                        ending_at = time.monotonic() + END_GRACE
+                token.undeclare()
+                info.undeclare()
+                while (sample := sub.try_recv()) is not None:  # what arrived before we stopped listening
+                    _write(writer, sample, tap)
+                sub.undeclare()
+        finally:
+            writer.metadata(PROCESS_METADATA, {name: json.dumps(entry) for name, entry in roster.items()})
     return 0
 
 
@@ -104,9 +100,10 @@ def _write(writer: LogWriter, sample: Any, tap: ViewerTap | None) -> str:
 
 
 def _roster(payload: bytes) -> dict[str, Any]:
+    """The processes of a `world/roster` sample; empty if the sample is not one."""
     try:
         doc = msgpack.unpackb(payload, raw=False)
         processes = doc["processes"]
         return {str(k): dict(v) for k, v in processes.items()} if isinstance(processes, dict) else {}
-    except Exception:  # not the world's roster: keep what we had
+    except Exception:  # anything else on the roster key (garbage, another tool's sample)
         return {}

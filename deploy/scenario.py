@@ -7,25 +7,28 @@ gain never silently falls back to a default.
 from __future__ import annotations
 
 import copy
+import itertools
 import math
-import re
 import tomllib
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
-from agents.laws import FlGains, LLGains, OrientationGains, VssGains
-from agents.supervisor import SupervisorParams
-from analysis.metrics import MetricParams
-from protocol.errors import ScenarioError
-from world.faults import KIND_KEYS, KINDS, NEEDS_ROBOT, Fault
-from world.model import ChannelParams, Perturbation, WorldParams
+from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
+from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
+from formation.agents.supervisor import SupervisorParams
+from formation.protocol.body import Body
+from formation.protocol.errors import ScenarioError
+from formation.protocol.keys import ID_PATTERN, ID_RULE
+from formation.protocol.tables import Table, describe_value, parse_value
+from formation.world.faults import Fault, fault_table, parse_plan
+from formation.world.model import ChannelParams, Perturbation, WorldConfig, WorldParams
 
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 SCENARIO_DIR = "scenarios"
+RULES = ("extended", "paper")
+"""`supervisor.rules`: "paper" turns every extension of the supervisor off (docs/reactive.md)."""
 # Defaults come from the dataclasses themselves, so each default lives in one place.
 _SUPERVISOR, _VSS, _ORIENTATION, _LL, _FL = SupervisorParams(), VssGains(), OrientationGains(), LLGains(), FlGains()
 _PERTURBATION, _CHANNEL = Perturbation(robot=""), ChannelParams()
@@ -33,7 +36,13 @@ _PERTURBATION, _CHANNEL = Perturbation(robot=""), ChannelParams()
 
 def bundled(name: str) -> Path:
     """Path of a scenario shipped with the package, e.g. bundled('column')."""
-    return Path(str(resources.files("deploy").joinpath(SCENARIO_DIR, f"{name}.toml")))
+    return Path(str(resources.files("formation.deploy").joinpath(SCENARIO_DIR, f"{name}.toml")))
+
+
+def bundled_names() -> list[str]:
+    """The scenarios shipped with the package, by name."""
+    folder = resources.files("formation.deploy").joinpath(SCENARIO_DIR)
+    return sorted(entry.name.removesuffix(".toml") for entry in folder.iterdir() if entry.name.endswith(".toml"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,24 +138,19 @@ class Scenario:
         )
 
     @property
-    def metric_params(self) -> MetricParams:
-        return MetricParams(self.supervisor.D, self.supervisor.d, self.run.tolerance)
+    def body(self) -> Body:
+        return self.supervisor.body
 
     def world_params(self) -> WorldParams:
-        limits = self.metric_params
-        return WorldParams(self.ids, self.run.dt, self.channel, limits.contact_distance, limits.unsafe_distance)
+        return WorldParams(self.ids, self.run.dt, self.channel, self.body, tuple(r.priority for r in self.robots))
+
+    def world_config(self) -> WorldConfig:
+        """Everything the world needs: its parameters, the start poses, the length of the run and its seed."""
+        return WorldConfig(self.world_params(), tuple(r.pose for r in self.robots), self.run.ticks, self.run.seed)
 
 
 # ---------------------------------------------------------------------------------------------
 # Reading and overriding
-
-
-def parse_value(text: str) -> Any:
-    """A --set value: any TOML value (number, bool, array, quoted string), else the bare string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
 
 
 def apply_override(doc: dict[str, Any], source: str, assignment: str) -> None:
@@ -220,115 +224,6 @@ def scenario_from_text(
 # Validation
 
 
-class _Table:
-    """Typed access to one TOML table that remembers which keys were read, to reject unknown ones."""
-
-    def __init__(self, source: str, prefix: str, data: Any) -> None:
-        if not isinstance(data, dict):
-            raise ScenarioError(source, prefix, f"must be a table, got {_kind(data)}")
-        self.source, self.prefix, self.data = source, prefix, data
-        self.used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.prefix}.{name}" if self.prefix else name
-
-    def fail(self, name: str, problem: str) -> ScenarioError:
-        return ScenarioError(self.source, self.key(name), problem)
-
-    def has(self, name: str) -> bool:
-        return name in self.data
-
-    def raw(self, name: str, default: Any = None, required: bool = False) -> Any:
-        self.used.add(name)
-        if name not in self.data:
-            if required:
-                raise self.fail(name, "is required")
-            return default
-        return self.data[name]
-
-    def number(
-        self,
-        name: str,
-        default: float | None = None,
-        *,
-        low: float | None = None,
-        high: float | None = None,
-        strict_low: bool = False,
-        finite: bool = True,
-    ) -> float:
-        value = self.raw(name, default, required=default is None)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(name, f"must be a number, got {_kind(value)}")
-        return _check_number(self, name, float(value), low, high, strict_low, finite)
-
-    def integer(self, name: str, default: int | None = None, *, low: int | None = None) -> int:
-        value = self.raw(name, default, required=default is None)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(name, f"must be an integer, got {_kind(value)}")
-        if low is not None and value < low:
-            raise self.fail(name, f"must be >= {low}, got {value}")
-        return value
-
-    def string(self, name: str, default: str | None = None, choices: Iterable[str] | None = None) -> str:
-        value = self.raw(name, default, required=default is None)
-        if not isinstance(value, str):
-            raise self.fail(name, f"must be a string, got {_kind(value)}")
-        if choices is not None and value not in tuple(choices):
-            raise self.fail(name, f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
-        return value
-
-    def vector(
-        self,
-        name: str,
-        size: int,
-        default: Sequence[float] | None = None,
-        *,
-        low: float | None = None,
-        finite: bool = True,
-    ) -> tuple[float, ...]:
-        value = self.raw(name, None if default is None else list(default), required=default is None)
-        if not isinstance(value, list) or len(value) != size:
-            raise self.fail(name, f"must be an array of {size} numbers, got {_kind(value)}")
-        out = []
-        for index, item in enumerate(value):
-            if isinstance(item, bool) or not isinstance(item, int | float):
-                raise self.fail(name, f"element {index} must be a number, got {_kind(item)}")
-            out.append(_check_number(self, name, float(item), low, None, False, finite))
-        return tuple(out)
-
-    def table(self, name: str) -> _Table:
-        return _Table(self.source, self.key(name), self.raw(name, {}))
-
-    def finish(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise self.fail(unknown[0], "unknown key")
-
-
-def _check_number(
-    table: _Table, name: str, value: float, low: float | None, high: float | None, strict_low: bool, finite: bool
-) -> float:
-    if math.isnan(value) or (finite and math.isinf(value)):
-        raise table.fail(name, f"must be finite, got {value}")
-    if low is not None and (value <= low if strict_low else value < low):
-        raise table.fail(name, f"must be {'>' if strict_low else '>='} {low:g}, got {value:g}")
-    if high is not None and value > high:
-        raise table.fail(name, f"must be <= {high:g}, got {value:g}")
-    return value
-
-
-def _kind(value: Any) -> str:
-    if isinstance(value, str):
-        return f"string {value!r}"
-    if isinstance(value, bool):
-        return f"boolean {str(value).lower()}"
-    if isinstance(value, list):
-        return f"array of {len(value)}"
-    if isinstance(value, dict):
-        return "table"
-    return f"{type(value).__name__} {value!r}"
-
-
 def _pair(values: tuple[float, ...]) -> tuple[float, float]:
     return values[0], values[1]
 
@@ -337,14 +232,50 @@ def _triple(values: tuple[float, ...]) -> tuple[float, float, float]:
     return values[0], values[1], values[2]
 
 
-def _with_finish(table: _Table, build: Callable[[_Table], Any]) -> Any:
+def _with_finish(table: Table, build: Callable[[Table], Any]) -> Any:
     result = build(table)
     table.finish()
     return result
 
 
+PAPER_RULES = {"lookahead": 0.0, "min_dwell": 0.0, "release_margin": 0.0}
+"""With `rules = "paper"`: no lookahead entry, no minimum dwell, no release margin, and the orientation
+exit at the entry angle ("until aligned"): the supervisor of Section 4.2 alone."""
+
+
+def _supervisor(t: Table, body: Body) -> SupervisorParams:
+    rules = t.string("rules", RULES[0], choices=RULES)
+    if rules == "paper":
+        for name in (*PAPER_RULES, "orientation_exit_deg"):
+            if t.has(name):
+                raise t.fail(name, "cannot be set with rules = 'paper' (which turns every extension off)")
+    enter = t.number(
+        "orientation_enter_deg", math.degrees(_SUPERVISOR.orientation_enter), low=0.0, high=180.0, strict_low=True
+    )
+    exit_default = enter if rules == "paper" else math.degrees(_SUPERVISOR.orientation_exit)
+    exit_ = t.number("orientation_exit_deg", exit_default, low=0.0, high=180.0)
+    if exit_ > enter:
+        raise t.fail("orientation_exit_deg", f"must be <= orientation_enter_deg ({enter:g}), got {exit_:g}")
+    extended = {
+        "lookahead": _SUPERVISOR.lookahead,
+        "min_dwell": _SUPERVISOR.min_dwell,
+        "release_margin": _SUPERVISOR.release_margin,
+    }
+    defaults = PAPER_RULES if rules == "paper" else extended
+    params = SupervisorParams(
+        body=body,
+        orientation_enter=math.radians(enter),
+        orientation_exit=math.radians(exit_),
+        release_margin=t.number("release_margin", defaults["release_margin"], low=0.0),
+        lookahead=t.number("lookahead", defaults["lookahead"], low=0.0),
+        min_dwell=t.number("min_dwell", defaults["min_dwell"], low=0.0),
+    )
+    t.finish()
+    return params
+
+
 def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scenario:
-    top = _Table(source, "", doc)
+    top = Table(source, "", doc)
     run_t = top.table("run")
     run = RunParams(
         duration=run_t.number("duration", low=0.0, strict_low=True),
@@ -357,30 +288,14 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         raise run_t.fail("dt", f"must not exceed run.duration ({run.duration:g}), got {run.dt:g}")
     run_t.finish()
 
-    body = top.table("body")
-    D = body.number("D", low=0.0, strict_low=True)
-    d = body.number("d", low=0.0)
-    delta = body.number("delta", low=0.0)
-    body.finish()
-
-    sup_t = top.table("supervisor")
-    enter = sup_t.number(
-        "orientation_enter_deg", math.degrees(_SUPERVISOR.orientation_enter), low=0.0, high=180.0, strict_low=True
+    body_t = top.table("body")
+    body = Body(
+        D=body_t.number("D", low=0.0, strict_low=True),
+        d=body_t.number("d", low=0.0),
+        delta=body_t.number("delta", low=0.0),
     )
-    exit_ = sup_t.number("orientation_exit_deg", math.degrees(_SUPERVISOR.orientation_exit), low=0.0, high=180.0)
-    if exit_ > enter:
-        raise sup_t.fail("orientation_exit_deg", f"must be <= orientation_enter_deg ({enter:g}), got {exit_:g}")
-    supervisor = SupervisorParams(
-        D=D,
-        d=d,
-        delta=delta,
-        orientation_enter=math.radians(enter),
-        orientation_exit=math.radians(exit_),
-        release_margin=sup_t.number("release_margin", _SUPERVISOR.release_margin, low=0.0),
-        lookahead=sup_t.number("lookahead", _SUPERVISOR.lookahead, low=0.0),
-        min_dwell=sup_t.number("min_dwell", _SUPERVISOR.min_dwell, low=0.0),
-    )
-    sup_t.finish()
+    body_t.finish()
+    supervisor = _supervisor(top.table("supervisor"), body)
 
     gains = top.table("gains")
     vss = _with_finish(
@@ -426,6 +341,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
     limits.finish()
 
     robots = _robots(top, source)
+    _no_overlap(robots, body, source)
     ids = {r.id for r in robots}
 
     chan = top.table("channel")
@@ -440,9 +356,9 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
     perturbations = []
     raw_perturbations = chan.raw("perturbation", [])
     if not isinstance(raw_perturbations, list):
-        raise chan.fail("perturbation", f"must be an array of tables, got {_kind(raw_perturbations)}")
+        raise chan.fail("perturbation", f"must be an array of tables, got {describe_value(raw_perturbations)}")
     for index, entry in enumerate(raw_perturbations):
-        t = _Table(source, f"channel.perturbation[{index}]", entry)
+        t = Table(source, f"channel.perturbation[{index}]", entry)
         robot = t.string("robot")
         if robot not in ids:
             raise t.fail("robot", f"no robot with id {robot!r}")
@@ -457,7 +373,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         t.finish()
     chan.finish()
 
-    faults = _faults(top, source, ids)
+    faults = parse_plan(top.raw("faults", []), source, ids)
     top.finish()
     channel_faults = tuple(f for f in faults if f.is_channel)
     channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations), delay, loss, channel_faults)
@@ -480,96 +396,19 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
     )
 
 
-def fault_table(spec: str, source: str = "--fault") -> dict[str, Any]:
-    """`KIND key=value ...` (the --fault syntax) as the [[faults]] table it stands for."""
-    words = spec.split()
-    if not words:
-        raise ScenarioError(source, "kind", "empty fault; expected 'KIND key=value ...'")
-    table: dict[str, Any] = {"kind": words[0]}
-    for word in words[1:]:
-        key, sep, value = word.partition("=")
-        if not sep or not key:
-            raise ScenarioError(source, f"{words[0]}.{word}", "expected key=value")
-        table[key] = parse_value(value)
-    return table
-
-
-def _faults(top: _Table, source: str, ids: set[str]) -> tuple[Fault, ...]:
-    raw = top.raw("faults", [])
-    if not isinstance(raw, list):
-        raise top.fail("faults", f"must be an array of tables, got {_kind(raw)}")
-    faults = []
-    for index, entry in enumerate(raw):
-        t = _Table(source, f"faults[{index}]", entry)
-        kind = t.string("kind", choices=KINDS)
-        at = t.number("at", 0.0, low=0.0)
-        until = t.number("until", math.inf, low=0.0, finite=False)
-        if until <= at:
-            raise t.fail("until", f"must be later than at ({at:g}), got {until:g}")
-        robot = t.string("robot", "")
-        if robot and robot not in ids:
-            raise t.fail("robot", f"no robot with id {robot!r}")
-        if kind in NEEDS_ROBOT and not robot:
-            raise t.fail("robot", f"a {kind} fault needs the robot it acts on")
-        link = None
-        if t.has("link"):
-            text = t.string("link")
-            ends = tuple(e for e in ids if text.startswith(e + "-") and text[len(e) + 1 :] in ids)
-            if len(ends) != 1:
-                raise t.fail("link", f"must be 'A-B' with two robot ids, got {text!r}")
-            link = (ends[0], text[len(ends[0]) + 1 :])
-        values: dict[str, Any] = {}
-        allowed = KIND_KEYS[kind]
-        for key in t.data:
-            if key not in ("kind", "at", "until", "robot", "link") and key not in allowed:
-                raise t.fail(key, f"is not a key of a {kind} fault (its keys: {', '.join(allowed) or 'none'})")
-        if "p" in allowed:
-            values["p"] = t.number("p", low=0.0, high=1.0)
-        if kind == "latency":
-            values["delay"] = t.number("delay", 0.0, low=0.0)
-            values["jitter"] = t.number("jitter", 0.0, low=0.0)
-        if kind == "range":
-            values["range"] = t.number("range", low=0.0)
-        if kind == "noise":
-            sigma = t.raw("sigma", required=True)
-            if isinstance(sigma, str):
-                t.data["sigma"] = sigma = [parse_value(v) for v in sigma.split(",")]
-            if isinstance(sigma, int | float) and not isinstance(sigma, bool):
-                t.data["sigma"] = [sigma, sigma, 0.0]
-            values["sigma"] = _triple(t.vector("sigma", 3, low=0.0))
-        if kind == "partition":
-            groups = t.raw("groups", required=True)
-            if isinstance(groups, str):
-                groups = [g.split(",") for g in groups.split("|")]
-            if not isinstance(groups, list) or not all(isinstance(g, list) for g in groups):
-                raise t.fail("groups", "must be an array of arrays of robot ids (or 'A,B|C' on the command line)")
-            for group in groups:
-                for rid in group:
-                    if rid not in ids:
-                        raise t.fail("groups", f"no robot with id {rid!r}")
-            values["groups"] = tuple(tuple(g) for g in groups)
-        if kind == "freeze":
-            values["hold"] = t.number("for", low=0.0, strict_low=True)
-        if kind == "world-loss":
-            values["hold"] = t.number("for", 0.0, low=0.0)
-        t.finish()
-        faults.append(Fault(kind, at, until, robot, link, **values))
-    return tuple(faults)
-
-
-def _robots(top: _Table, source: str) -> tuple[RobotSpec, ...]:
+def _robots(top: Table, source: str) -> tuple[RobotSpec, ...]:
     raw = top.raw("robots", required=True)
     if not isinstance(raw, list) or not raw:
-        raise top.fail("robots", f"must be a non-empty array of tables, got {_kind(raw)}")
+        raise top.fail("robots", f"must be a non-empty array of tables, got {describe_value(raw)}")
     robots: list[RobotSpec] = []
     seen_ids: dict[str, int] = {}
     seen_priorities: dict[int, str] = {}
     for index, entry in enumerate(raw):
         label = entry.get("id") if isinstance(entry, dict) and isinstance(entry.get("id"), str) else index
-        t = _Table(source, f"robots[{label}]", entry)
+        t = Table(source, f"robots[{label}]", entry)
         rid = t.string("id")
         if not ID_PATTERN.match(rid):
-            raise t.fail("id", f"must be 1-32 characters of A-Z, a-z, 0-9, _ or -, got {rid!r}")
+            raise t.fail("id", f"must be {ID_RULE}, got {rid!r}")
         if rid in seen_ids:
             raise t.fail("id", f"duplicate id {rid!r} (also robots[{seen_ids[rid]}])")
         seen_ids[rid] = index
@@ -609,3 +448,15 @@ def _robots(top: _Table, source: str) -> tuple[RobotSpec, ...]:
             f"the leader must have the highest priority (lowest number); {lowest.id!r} has {lowest.priority}",
         )
     return tuple(robots)
+
+
+def _no_overlap(robots: Sequence[RobotSpec], body: Body, source: str) -> None:
+    """Bodies that start inside each other are not a situation any law can resolve."""
+    for a, b in itertools.combinations(robots, 2):
+        rho = math.dist(a.pose[:2], b.pose[:2])
+        if body.contact(rho):
+            raise ScenarioError(
+                source,
+                f"robots[{b.id}].pose",
+                f"starts {rho:.3f} m from {a.id}: the bodies overlap (closer than 2D = {body.contact_distance:g} m)",
+            )

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from analysis.progress import Progress
-from protocol.errors import ScenarioError
-from world.faults import CHANNEL_KINDS, KIND_KEYS
+from formation.analysis.progress import Progress
+from formation.protocol.errors import ScenarioError
+from formation.world.faults import CHANNEL, KINDS
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,8 +37,10 @@ def parse_axis(text: str) -> Axis:
     kind, dot, key = name.partition(".")
     if not sep or not dot:
         raise ScenarioError("--vary", text, "must be KIND.KEY=V1,V2,... (e.g. loss.p=0,0.1,0.3)")
-    if kind not in CHANNEL_KINDS or key not in KIND_KEYS[kind] or kind == "partition":
-        raise ScenarioError("--vary", name, f"must be a numeric key of a channel fault ({', '.join(CHANNEL_KINDS)})")
+    numeric = {k.name: [x.name for x in k.keys if x.numeric] for k in KINDS.values() if k.acts_in == CHANNEL}
+    if key not in numeric.get(kind, ()):
+        choices = ", ".join(f"{k}.{x}" for k, keys in numeric.items() for x in keys)
+        raise ScenarioError("--vary", name, f"must be a numeric key of a channel fault ({choices})")
     try:
         numbers = tuple(float(v) for v in values.split(","))
     except ValueError:
@@ -59,8 +61,8 @@ def _faults(axes: Sequence[Axis], point: tuple[float, ...]) -> list[str]:
 
 
 def _trial(job: tuple[str, list[str], list[str], int]) -> tuple[bool, bool]:
-    from deploy.scenario import load_scenario
-    from deploy.simulate import simulate
+    from formation.deploy.scenario import load_scenario
+    from formation.deploy.simulate import simulate
 
     path, overrides, faults, seed = job
     scenario = load_scenario(path, [*overrides, f"run.seed={seed}"], None, faults)

@@ -1,4 +1,8 @@
-"""One exception root for the whole project; each subclass also derives from the matching builtin."""
+"""One exception root for the whole project; each subclass also derives from the matching builtin.
+
+`exit_code` is what the command line returns for an error of that class: 2 only for bad input (a
+scenario, a flag, a file that is not a log), 1 for a failure of the system (transport, log I/O).
+"""
 
 from __future__ import annotations
 
@@ -6,8 +10,16 @@ from __future__ import annotations
 class FormationError(Exception):
     """Root of every error raised on purpose by this project."""
 
+    exit_code = 1
 
-class ScenarioError(FormationError, ValueError):
+
+class InputError(FormationError, ValueError):
+    """Bad input from the user: a scenario, an option or a file that is not what it should be."""
+
+    exit_code = 2
+
+
+class ScenarioError(InputError):
     """A scenario file or override is invalid; the message names the file, the key and the problem."""
 
     def __init__(self, source: str, key: str, problem: str) -> None:
@@ -23,3 +35,13 @@ class ControlError(FormationError, ValueError):
 
 class DecodeError(FormationError, ValueError):
     """Bytes off the wire do not form a valid message."""
+
+
+class TransportError(FormationError, ConnectionError):
+    """Zenoh could not be configured or the peers never showed up."""
+
+
+class Interrupted(FormationError, InterruptedError):
+    """SIGINT or SIGTERM arrived while the process was waiting: it shuts down cleanly (exit 130)."""
+
+    exit_code = 130

@@ -5,9 +5,11 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from protocol.errors import ScenarioError
+from formation.protocol.errors import ScenarioError
 
-NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+"""Robot ids and fleet names: one chunk of a key expression, safe in file names and on a command line."""
+ID_RULE = "1-32 characters of A-Z, a-z, 0-9, _ or -"
 
 
 @dataclass(frozen=True, slots=True)
@@ -17,10 +19,8 @@ class FleetKeys:
     fleet: str = "default"
 
     def __post_init__(self) -> None:
-        if not NAME.match(self.fleet):
-            raise ScenarioError(
-                "--fleet", "fleet", f"must be 1-32 characters of A-Z, a-z, 0-9, _ or -, got {self.fleet!r}"
-            )
+        if not ID_PATTERN.match(self.fleet):
+            raise ScenarioError("--fleet", "fleet", f"must be {ID_RULE}, got {self.fleet!r}")
 
     @property
     def prefix(self) -> str:
@@ -63,6 +63,11 @@ class FleetKeys:
     def stats(self) -> str:
         """The world's account of the link at the end of a run: latency, missed ticks, invalid samples."""
         return f"{self.prefix}/world/stats"
+
+    @property
+    def timing(self) -> str:
+        """The world's own measure of each robot's latency: observation published -> command received."""
+        return f"{self.prefix}/world/timing"
 
     def end(self, rid: str) -> str:
         """World -> robot: the run is over."""

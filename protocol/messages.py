@@ -7,6 +7,8 @@ from dataclasses import dataclass
 MODES = ("vr", "orientation", "ll_reference", "ll_follower", "ll_rear", "ll_safe", "lead", "hold", "failed")
 """Modes a robot reports: the paper's six, plus `lead` (the reference robot), `hold` (no data, v = 0) and
 `failed`, which only the world reports, for a robot it considers dead (stopped, an obstacle to the rest)."""
+CLOCKS = ("lockstep", "realtime")
+"""How the world's ticks advance: when every live robot has answered, or with the wall clock."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,4 +1,4 @@
-"""Zenoh plumbing shared by every process: flags, session config, presence, process info, shutdown.
+"""Zenoh plumbing shared by every process: flags, session config, presence, process info.
 
 Sessions are peer mode with multicast scouting off; the world listens on an explicit loopback endpoint
 and the others connect to it (gossip then links peers directly). No router binary is needed.
@@ -10,7 +10,6 @@ import argparse
 import json
 import os
 import posixpath
-import signal
 import socket
 import sys
 import time
@@ -21,22 +20,20 @@ from typing import Any
 import msgpack
 import zenoh
 
-from protocol.errors import FormationError, ScenarioError
-from protocol.keys import FleetKeys
-from protocol.wire import encode_map
+from formation.protocol.errors import ScenarioError, TransportError
+from formation.protocol.keys import FleetKeys
+from formation.protocol.stop import STOP
+from formation.protocol.wire import encode_map
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
-
-
-class TransportError(FormationError, ConnectionError):
-    """Zenoh could not be configured or the peers never showed up."""
+MODES = ("peer", "client", "router")
 
 
 def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
     """The flags zenoh-python's own examples take, plus the fleet name."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="zenoh mode (peer)")
+    group.add_argument("--mode", choices=MODES, default="peer", help="zenoh mode (peer)")
     group.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to")
     group.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on")
     group.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (flags override it)")
@@ -44,33 +41,68 @@ def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
 
 
-def zenoh_config(args: argparse.Namespace, *, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> Any:
-    """A zenoh.Config from the flags; `listen`/`connect` are the defaults used when the flags give none."""
-    try:
-        cfg = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
-    except Exception as exc:  # zenoh raises its own error type for unreadable or invalid files
-        raise ScenarioError(args.config, "<file>", f"invalid zenoh config: {exc}") from None
-    entries: list[tuple[str, str]] = [
-        ("mode", json.dumps(args.mode)),
-        ("scouting/multicast/enabled", "false"),
-        ("connect/endpoints", json.dumps(list(args.connect or connect))),
-        ("listen/endpoints", json.dumps(list(args.listen or listen))),
-    ]
-    for item in args.cfg or ():
-        key, sep, value = item.partition(":")
-        if not sep or not key:
-            raise ScenarioError("--cfg", item, "must be KEY:VALUE")
-        entries.append((key, value))
-    for key, value in entries:
+@dataclass(frozen=True, slots=True)
+class ZenohOptions:
+    """How one process joins the fleet's Zenoh network: the flags of `add_zenoh_flags`, as plain data."""
+
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    entries: tuple[str, ...] = ()
+    """`--cfg KEY:VALUE` settings, applied last."""
+    fleet: str = "default"
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
+        return cls(
+            args.mode,
+            tuple(args.connect or ()),
+            tuple(args.listen or ()),
+            args.config,
+            tuple(args.cfg or ()),
+            args.fleet,
+        )
+
+    @property
+    def keys(self) -> FleetKeys:
+        return FleetKeys(self.fleet)
+
+    def config(self, *, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> Any:
+        """A zenoh.Config; `listen`/`connect` are the defaults used when the options give none.
+
+        The one place a session config is built: multicast scouting is always off (it fails silently here).
+        """
         try:
-            cfg.insert_json5(key, value)
-        except Exception as exc:  # an unknown key or a bad value
-            raise ScenarioError("--cfg", key, f"rejected by zenoh: {exc}") from None
-    return cfg
+            cfg = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        except Exception as exc:  # zenoh raises its own error type for unreadable or invalid files
+            raise ScenarioError(self.config_file or "", "<file>", f"invalid zenoh config: {exc}") from None
+        entries: list[tuple[str, str]] = [
+            ("mode", json.dumps(self.mode)),
+            ("scouting/multicast/enabled", "false"),
+            ("connect/endpoints", json.dumps(list(self.connect or connect))),
+            ("listen/endpoints", json.dumps(list(self.listen or listen))),
+        ]
+        for item in self.entries:
+            key, sep, value = item.partition(":")
+            if not sep or not key:
+                raise ScenarioError("--cfg", item, "must be KEY:VALUE")
+            entries.append((key, value))
+        for key, value in entries:
+            try:
+                cfg.insert_json5(key, value)
+            except Exception as exc:  # an unknown key or a bad value
+                raise ScenarioError("--cfg", key, f"rejected by zenoh: {exc}") from None
+        return cfg
 
 
-def fleet_keys(args: argparse.Namespace) -> FleetKeys:
-    return FleetKeys(args.fleet)
+def open_session(cfg: Any) -> Any:
+    """A zenoh session (a context manager); a failure to open it is a TransportError naming the cause."""
+    try:
+        return zenoh.open(cfg)
+    except Exception as exc:  # zenoh raises its own ZError for every kind of failure
+        endpoints = cfg.get_json("connect/endpoints")
+        raise TransportError(f"cannot open a zenoh session (connect {endpoints}): {exc}") from None
 
 
 def free_port() -> int:
@@ -79,20 +111,6 @@ def free_port() -> int:
         s.bind(("127.0.0.1", 0))
         port: int = s.getsockname()[1]
         return port
-
-
-class Interrupted(Exception):
-    """SIGINT or SIGTERM arrived: the process shuts down cleanly."""
-
-
-def raise_on_signals() -> None:
-    """Turn SIGINT and SIGTERM into `Interrupted`, which also wakes a blocking zenoh recv()."""
-
-    def handler(signum: int, frame: object) -> None:
-        raise Interrupted(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,6 +169,7 @@ def await_tokens(session: Any, wanted: set[str], timeout: float, what: str) -> N
     )
     try:
         while not wanted <= seen:
+            STOP.check()
             sample = sub.try_recv()
             if sample is None:
                 if time.monotonic() > deadline:

@@ -7,6 +7,11 @@ from its last broadcast, so both sides share this single copy.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Any, overload
+
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
 
 
 def arc_step(x: float, y: float, theta: float, v: float, omega: float, dt: float) -> tuple[float, float, float]:
@@ -22,6 +27,10 @@ def arc_step(x: float, y: float, theta: float, v: float, omega: float, dt: float
     return x + step * math.cos(mid), y + step * math.sin(mid), theta + 2.0 * half
 
 
-def wrap_angle(angle: float) -> float:
-    """The angle in [-pi, pi)."""
+@overload
+def wrap_angle(angle: float) -> float: ...
+@overload
+def wrap_angle(angle: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+def wrap_angle(angle: Any) -> Any:
+    """The angle in [-pi, pi), for one angle or an array of them."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi

@@ -12,8 +12,8 @@ from typing import Any
 
 import msgpack
 
-from protocol.errors import DecodeError
-from protocol.messages import MODES, Broadcast, Command, Event, Observation, Truth
+from formation.protocol.errors import DecodeError
+from formation.protocol.messages import MODES, Broadcast, Command, Event, Observation, Truth
 
 VERSION = 1
 MAX_PAYLOAD = 1 << 20

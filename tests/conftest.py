@@ -6,13 +6,15 @@ import os
 import signal
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 
-from deploy.scenario import Scenario, bundled, load_scenario
+from formation.deploy.scenario import Scenario, bundled, load_scenario
+
+CLI = (sys.executable, "-m", "formation.deploy.cli")
 
 
 def scenario(name: str, *overrides: str, controller: str | None = None) -> Scenario:
@@ -22,6 +24,12 @@ def scenario(name: str, *overrides: str, controller: str | None = None) -> Scena
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261214)
+
+
+def _require_process_mark(request: pytest.FixtureRequest) -> None:
+    """A test that starts OS processes must say so, so that `pytest -m "not process"` stays fast."""
+    if request.node.get_closest_marker("process") is None:
+        raise pytest.UsageError(f"{request.node.nodeid} starts processes but is not marked @pytest.mark.process")
 
 
 class Fleet:
@@ -34,7 +42,7 @@ class Fleet:
 
     def cli(self, *args: str, **popen: Any) -> subprocess.Popen[str]:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *args],
+            [*CLI, *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -72,9 +80,24 @@ class Fleet:
 
 @pytest.fixture
 def fleet(request: pytest.FixtureRequest) -> Iterator[Fleet]:
+    _require_process_mark(request)
     name = "t" + hashlib.sha1(request.node.nodeid.encode()).hexdigest()[:10] + f"{os.getpid() % 1000}"
     f = Fleet(name)
     try:
         yield f
     finally:
         f.cleanup()
+
+
+Cli = Callable[..., subprocess.CompletedProcess[str]]
+
+
+@pytest.fixture
+def cli(request: pytest.FixtureRequest) -> Cli:
+    """`formation ARGS...` as a finished subprocess (stdout, stderr, exit code)."""
+    _require_process_mark(request)
+
+    def run(*args: str, timeout: float = 300, **popen: Any) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, **popen)
+
+    return run

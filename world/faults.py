@@ -1,38 +1,31 @@
-"""Fault plans: what goes wrong, when, and where.
+"""Fault plans: what goes wrong, when, and where. Every fault kind is declared here, once.
 
-Channel faults act inside the world's channel model (`world/model.py`); process faults are carried out
-on the real processes by the launcher (`deploy/launch.py`). A fault is active for at <= t < until
-(simulated seconds). `robot` limits a channel fault to the links to and from that robot, `link`
-("A-B") to that pair, in both directions; neither means every link.
+A kind's declaration (`KINDS`) gives its keys, how each is read and validated, how it is described,
+and where it acts. Its effect lives in one place too: channel faults inside the world's channel model
+(`world/model.py`), process faults on the real processes, carried out by the launcher
+(`deploy/launch.py`). Adding a kind touches `KINDS` and that effect.
+
+A fault is active for at <= t < until (simulated seconds). `robot` limits a channel fault to the links
+to and from that robot, `link` ("A-B") to that pair, in both directions; neither means every link.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
+from typing import Any
 
-CHANNEL_KINDS = ("loss", "latency", "duplicate", "reorder", "range", "partition", "noise")
-PROCESS_KINDS = ("crash", "freeze", "restart", "leader-loss", "world-loss", "recorder-loss")
-KINDS = CHANNEL_KINDS + PROCESS_KINDS
-KIND_KEYS: dict[str, tuple[str, ...]] = {
-    "loss": ("p",),
-    "latency": ("delay", "jitter"),
-    "duplicate": ("p",),
-    "reorder": ("p",),
-    "range": ("range",),
-    "partition": ("groups",),
-    "noise": ("sigma",),
-    "crash": (),
-    "freeze": ("for",),
-    "restart": (),
-    "leader-loss": (),
-    "world-loss": ("for",),
-    "recorder-loss": (),
-}
-"""The keys of each kind besides kind, at, until, robot and link."""
-NEEDS_ROBOT = ("crash", "freeze", "restart")
+from formation.protocol.errors import ScenarioError
+from formation.protocol.tables import Table, describe_value, parse_value
+
+CHANNEL = "channel"
+"""Acts inside the world's channel model: a pure function of the world's state and its seeded generator."""
+PROCESS = "process"
+"""Acts on the real processes (signals, restarts): carried out by the launcher of `formation run`."""
 REORDER_MAX_TICKS = 3
 """A reordered broadcast is held back 1 to this many extra ticks, so that later ones overtake it."""
+COMMON_KEYS = ("kind", "at", "until", "robot", "link")
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,7 +47,7 @@ class Fault:
 
     @property
     def is_channel(self) -> bool:
-        return self.kind in CHANNEL_KINDS
+        return KINDS[self.kind].acts_in == CHANNEL
 
     def active(self, t: float) -> bool:
         return self.at <= t < self.until
@@ -74,18 +67,204 @@ class Fault:
         return -1
 
     def describe(self) -> str:
-        where = f" robot={self.robot}" if self.robot else ""
-        where += f" link={self.link[0]}-{self.link[1]}" if self.link else ""
-        values = {
-            "loss": f"p={self.p:g}",
-            "latency": f"delay={self.delay:g} jitter={self.jitter:g}",
-            "duplicate": f"p={self.p:g}",
-            "reorder": f"p={self.p:g}",
-            "range": f"range={self.range:g}",
-            "partition": "groups=" + "|".join(",".join(g) for g in self.groups),
-            "noise": "sigma=" + ",".join(f"{s:g}" for s in self.sigma),
-            "freeze": f"for={self.hold:g}",
-            "world-loss": f"for={self.hold:g}" if self.hold else "",
-        }.get(self.kind, "")
-        until = "" if math.isinf(self.until) else f" until={self.until:g}"
-        return f"{self.kind} at={self.at:g}{until}{where} {values}".strip()
+        """The fault in the --fault syntax (what the log's fault events say)."""
+        kind = KINDS[self.kind]
+        words = [self.kind, f"at={self.at:g}"]
+        if not math.isinf(self.until):
+            words.append(f"until={self.until:g}")
+        if self.robot:
+            words.append(f"robot={self.robot}")
+        if self.link:
+            words.append(f"link={self.link[0]}-{self.link[1]}")
+        for key in kind.keys:
+            value = getattr(self, key.field)
+            if key.required or value != key.default:
+                words.append(f"{key.name}={key.show(value)}")
+        return " ".join(words)
+
+
+# ---------------------------------------------------------------------------------------------
+# How each kind's keys are read, validated and shown
+
+Reader = Callable[[Table, str, Collection[str]], Any]
+
+
+@dataclass(frozen=True, slots=True)
+class FaultKey:
+    name: str
+    """The key in a [[faults]] table and on the command line."""
+    field: str
+    """The `Fault` attribute it sets."""
+    read: Reader
+    show: Callable[[Any], str]
+    required: bool = True
+    default: Any = None
+    numeric: bool = True
+    """Whether `formation sweep --vary KIND.KEY=...` may vary it."""
+
+
+@dataclass(frozen=True, slots=True)
+class FaultKind:
+    name: str
+    acts_in: str
+    keys: tuple[FaultKey, ...] = ()
+    needs_robot: bool = False
+    summary: str = ""
+
+
+def _probability(t: Table, name: str, ids: Collection[str]) -> float:
+    return t.number(name, low=0.0, high=1.0)
+
+
+def _seconds(default: float | None, positive: bool = False) -> Reader:
+    def read(t: Table, name: str, ids: Collection[str]) -> float:
+        return t.number(name, default, low=0.0, strict_low=positive)
+
+    return read
+
+
+def _metres(t: Table, name: str, ids: Collection[str]) -> float:
+    return t.number(name, low=0.0)
+
+
+def _sigma(t: Table, name: str, ids: Collection[str]) -> tuple[float, float, float]:
+    raw = t.raw(name, required=True)
+    if isinstance(raw, str):  # the command line's "0.1,0.1,0.01"
+        t.data[name] = raw = [parse_value(v) for v in raw.split(",")]
+    if isinstance(raw, int | float) and not isinstance(raw, bool):  # one sigma for x and y
+        t.data[name] = [raw, raw, 0.0]
+    x, y, th = t.vector(name, 3, low=0.0)
+    return x, y, th
+
+
+def _groups(t: Table, name: str, ids: Collection[str]) -> tuple[tuple[str, ...], ...]:
+    raw = t.raw(name, required=True)
+    if isinstance(raw, str):  # the command line's "A,B|C"
+        raw = [g.split(",") for g in raw.split("|")]
+    if not isinstance(raw, list) or not all(isinstance(g, list) for g in raw):
+        raise t.fail(name, "must be an array of arrays of robot ids (or 'A,B|C' on the command line)")
+    for group in raw:
+        for rid in group:
+            if rid not in ids:
+                raise t.fail(name, f"no robot with id {rid!r}")
+    return tuple(tuple(g) for g in raw)
+
+
+def _number(value: float) -> str:
+    return f"{value:g}"
+
+
+P = FaultKey("p", "p", _probability, _number)
+FOR_ROBOT = FaultKey("for", "hold", _seconds(None, positive=True), _number)
+
+KINDS: dict[str, FaultKind] = {
+    kind.name: kind
+    for kind in (
+        FaultKind("loss", CHANNEL, (P,), summary="each broadcast over a link is lost with probability p"),
+        FaultKind(
+            "latency",
+            CHANNEL,
+            (
+                FaultKey("delay", "delay", _seconds(0.0), _number, required=False, default=0.0),
+                FaultKey("jitter", "jitter", _seconds(0.0), _number, required=False, default=0.0),
+            ),
+            summary="broadcasts arrive delay s later, uniformly +- jitter",
+        ),
+        FaultKind("duplicate", CHANNEL, (P,), summary="a broadcast arrives twice (one tick apart) with probability p"),
+        FaultKind(
+            "reorder", CHANNEL, (P,), summary=f"a broadcast is held back 1-{REORDER_MAX_TICKS} ticks with probability p"
+        ),
+        FaultKind(
+            "range", CHANNEL, (FaultKey("range", "range", _metres, _number),), summary="the communication range (m)"
+        ),
+        FaultKind(
+            "partition",
+            CHANNEL,
+            (FaultKey("groups", "groups", _groups, lambda g: "|".join(",".join(x) for x in g), numeric=False),),
+            summary="links between the groups are cut",
+        ),
+        FaultKind(
+            "noise",
+            CHANNEL,
+            (FaultKey("sigma", "sigma", _sigma, lambda s: ",".join(f"{v:g}" for v in s), numeric=False),),
+            summary="a burst of Gaussian sensing noise [sx, sy, sth] on own poses and on what is heard",
+        ),
+        FaultKind("crash", PROCESS, needs_robot=True, summary="SIGKILL of the robot's process"),
+        FaultKind("freeze", PROCESS, (FOR_ROBOT,), needs_robot=True, summary="SIGSTOP, then SIGCONT after for s"),
+        FaultKind("restart", PROCESS, needs_robot=True, summary="start the robot's process again"),
+        FaultKind("leader-loss", PROCESS, summary="SIGKILL of the current reference robot"),
+        FaultKind(
+            "world-loss",
+            PROCESS,
+            (FaultKey("for", "hold", _seconds(0.0), _number, required=False, default=0.0),),
+            summary="SIGKILL of the world; with for, SIGSTOP and SIGCONT after for wall seconds (an outage)",
+        ),
+        FaultKind("recorder-loss", PROCESS, summary="SIGKILL of the recorder, restarted on a new segment"),
+    )
+}
+CHANNEL_KINDS = tuple(name for name, kind in KINDS.items() if kind.acts_in == CHANNEL)
+PROCESS_KINDS = tuple(name for name, kind in KINDS.items() if kind.acts_in == PROCESS)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading plans
+
+
+def fault_table(spec: str, source: str = "--fault") -> dict[str, Any]:
+    """`KIND key=value ...` (the --fault syntax) as the [[faults]] table it stands for."""
+    words = spec.split()
+    if not words:
+        raise ScenarioError(source, "kind", "empty fault; expected 'KIND key=value ...'")
+    table: dict[str, Any] = {"kind": words[0]}
+    for word in words[1:]:
+        key, sep, value = word.partition("=")
+        if not sep or not key:
+            raise ScenarioError(source, f"{words[0]}.{word}", "expected key=value")
+        table[key] = parse_value(value)
+    return table
+
+
+def parse_fault(t: Table, ids: Collection[str]) -> Fault:
+    """One [[faults]] table, validated against its kind's declaration."""
+    kind = KINDS[t.string("kind", choices=KINDS)]
+    at = t.number("at", 0.0, low=0.0)
+    until = t.number("until", math.inf, low=0.0, finite=False)
+    if until <= at:
+        raise t.fail("until", f"must be later than at ({at:g}), got {until:g}")
+    robot = t.string("robot", "")
+    if robot and robot not in ids:
+        raise t.fail("robot", f"no robot with id {robot!r}")
+    if kind.needs_robot and not robot:
+        raise t.fail("robot", f"a {kind.name} fault needs the robot it acts on")
+    link = None
+    if t.has("link"):
+        text = t.string("link")
+        ends = tuple(e for e in ids if text.startswith(e + "-") and text[len(e) + 1 :] in ids)
+        if len(ends) != 1:
+            raise t.fail("link", f"must be 'A-B' with two robot ids, got {text!r}")
+        link = (ends[0], text[len(ends[0]) + 1 :])
+    names = [key.name for key in kind.keys]
+    for name in t.data:
+        if name not in COMMON_KEYS and name not in names:
+            raise t.fail(name, f"is not a key of a {kind.name} fault (its keys: {', '.join(names) or 'none'})")
+    values = {key.field: key.read(t, key.name, ids) for key in kind.keys}
+    t.finish()
+    return Fault(kind.name, at, until, robot, link, **values)
+
+
+def parse_plan(raw: Any, source: str, ids: Collection[str], prefix: str = "faults") -> tuple[Fault, ...]:
+    """The [[faults]] array of a scenario."""
+    if not isinstance(raw, list):
+        raise ScenarioError(source, prefix, f"must be an array of tables, got {describe_value(raw)}")
+    return tuple(parse_fault(Table(source, f"{prefix}[{i}]", entry), ids) for i, entry in enumerate(raw))
+
+
+def refuse_process_faults(faults: Sequence[Fault], command: str) -> None:
+    """Process faults need real processes: an in-process run would silently ignore them."""
+    for i, fault in enumerate(faults):
+        if not fault.is_channel:
+            raise ScenarioError(
+                command,
+                f"faults[{i}].kind",
+                f"{fault.kind} is a process fault, carried out only by `formation run`; {command} runs in one process",
+            )

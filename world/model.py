@@ -11,15 +11,17 @@ that a seed fixes the run.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from protocol.messages import Broadcast, Event, Observation
-from protocol.unicycle import arc_step, wrap_angle
-from world.faults import REORDER_MAX_TICKS, Fault
+from formation.protocol.body import Body
+from formation.protocol.messages import Broadcast, Event, Observation, Truth
+from formation.protocol.stats import percentiles
+from formation.protocol.unicycle import arc_step, wrap_angle
+from formation.world.faults import REORDER_MAX_TICKS, Fault
 
 Pose = tuple[float, float, float]
 Triple = tuple[float, float, float]
@@ -73,8 +75,9 @@ class WorldParams:
     ids: tuple[str, ...]
     dt: float
     channel: ChannelParams = field(default_factory=ChannelParams)
-    contact_distance: float = 0.0
-    unsafe_distance: float = 0.0
+    body: Body = field(default_factory=Body)
+    priorities: tuple[int, ...] = ()
+    """Per robot in ids order: what the world says of a robot it has failed (an obstacle of that priority)."""
 
 
 @dataclass
@@ -90,7 +93,6 @@ class LinkStats:
     latencies: list[float] = field(default_factory=list)
 
     def as_map(self) -> dict[str, Any]:
-        lat = np.array(self.latencies) if self.latencies else None
         return {
             "clock": self.clock,
             "ticks": self.ticks,
@@ -98,34 +100,53 @@ class LinkStats:
             "missed_ticks": self.missed_ticks,
             "late_commands": self.late_commands,
             "invalid": self.invalid,
-            "latency": None
-            if lat is None
-            else {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": len(lat)},
+            "latency": {**percentiles(self.latencies), "n": len(self.latencies)} if self.latencies else None,
         }
+
+
+Pending = Mapping[int, tuple[tuple[Broadcast, ...], ...]]
+"""Broadcasts in flight: delivery tick -> per receiver (in params.ids order), what arrives then."""
+Proximity = frozenset[tuple[str, str, str]]
+"""The (level, robot, robot) pairs currently closer than a limit: level is "contact" or "unsafe"."""
 
 
 @dataclass(frozen=True, slots=True)
 class WorldState:
+    """Ground truth between two ticks: the poses, the broadcasts in flight and which pairs are close."""
+
     tick: int
     poses: tuple[Pose, ...]
+    pending: Pending = field(default_factory=dict)
+    close: Proximity = frozenset()
 
     def time(self, dt: float) -> float:
         return self.tick * dt
 
 
-def integrate(params: WorldParams, state: WorldState, commands: Mapping[str, tuple[float, float]]) -> WorldState:
-    """Advance every robot by one tick under its held command; a robot with no command stands still."""
+@dataclass(frozen=True, slots=True)
+class WorldConfig:
+    """What a world needs to run a scenario: its parameters, where the robots start, how long, which seed."""
+
+    params: WorldParams
+    start: tuple[Pose, ...]
+    ticks: int
+    seed: int
+
+    def initial_state(self) -> WorldState:
+        return WorldState(0, self.start)
+
+    def generator(self) -> np.random.Generator:
+        return np.random.default_rng(self.seed)
+
+
+def integrate(params: WorldParams, state: WorldState, commands: Sequence[tuple[float, float]]) -> WorldState:
+    """Advance every robot by one tick under its command (in ids order), held over the tick."""
     dt = params.dt
     poses = []
-    for rid, (x, y, th) in zip(params.ids, state.poses, strict=True):
-        v, omega = commands.get(rid, (0.0, 0.0))
+    for (x, y, th), (v, omega) in zip(state.poses, commands, strict=True):
         nx, ny, nth = arc_step(x, y, th, v, omega, dt)
         poses.append((nx, ny, wrap_angle(nth)))
-    return WorldState(state.tick + 1, tuple(poses))
-
-
-Pending = Mapping[int, tuple[tuple[Broadcast, ...], ...]]
-"""Broadcasts in flight: delivery tick -> per receiver (in params.ids order), what arrives then."""
+    return replace(state, tick=state.tick + 1, poses=tuple(poses))
 
 
 def transmit(
@@ -250,25 +271,60 @@ def _replace_pose(b: Broadcast, pose: Pose) -> Broadcast:
     return Broadcast(b.id, b.tick, b.t, pose[0], pose[1], pose[2], b.v, b.omega, b.priority, b.mode, b.leaders)
 
 
-Proximity = frozenset[tuple[str, str, str]]
-"""The (level, robot, robot) pairs currently closer than a limit: level is "contact" or "unsafe"."""
-
-
 def proximity_events(
     params: WorldParams, poses: tuple[Pose, ...], t: float, before: Proximity
 ) -> tuple[list[Event], Proximity]:
-    """Events for pairs that came closer than 2D (contact) or 2(D + d) (unsafe) at this tick."""
+    """Events for pairs that came into contact (closer than 2D) or unsafe (within 2(D + d)) at this tick."""
     ids = params.ids
+    body = params.body
     now = set()
     events = []
     for i in range(len(ids)):
         xi, yi, _ = poses[i]
         for j in range(i + 1, len(ids)):
             dist = math.hypot(poses[j][0] - xi, poses[j][1] - yi)
-            for level, limit in (("contact", params.contact_distance), ("unsafe", params.unsafe_distance)):
-                if dist < limit:
+            for level, close in (("contact", body.contact(dist)), ("unsafe", body.unsafe(dist))):
+                if close:
                     key = (level, ids[i], ids[j])
                     now.add(key)
                     if key not in before:
                         events.append(Event(level, t, ids[i], f"{ids[i]}-{ids[j]} at {dist:.3f} m"))
     return events, frozenset(now)
+
+
+# ---------------------------------------------------------------------------------------------
+# One tick, as the in-process simulator and the world process both run it
+
+
+def begin_tick(
+    params: WorldParams, state: WorldState, rng: np.random.Generator
+) -> tuple[dict[str, Observation], WorldState]:
+    """Every robot's observation for this tick; what arrived leaves the pipe."""
+    observations, pending = observe(params, state, state.pending, rng)
+    return observations, replace(state, pending=pending)
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    state: WorldState
+    truth: Truth
+    events: tuple[Event, ...]
+
+
+def finish_tick(
+    params: WorldParams,
+    state: WorldState,
+    commands: Sequence[tuple[float, float]],
+    modes: Sequence[str],
+    live: Sequence[bool],
+    broadcasts: Mapping[str, Broadcast],
+    rng: np.random.Generator,
+) -> TickResult:
+    """Finish the tick: its ground truth, its proximity events, the broadcasts put in flight, and the
+    integration under the applied commands (in ids order)."""
+    t = state.time(params.dt)
+    truth = Truth(state.tick, t, params.ids, state.poses, tuple(commands), tuple(modes), tuple(live))
+    events, close = proximity_events(params, state.poses, t, state.close)
+    pending = transmit(params, state.pending, state.tick, broadcasts, rng)
+    moved = integrate(params, state, commands)
+    return TickResult(replace(moved, pending=pending, close=close), truth, tuple(events))

@@ -1,7 +1,9 @@
 """The world as an OS process: ground truth, physics and radio, around the pure world step.
 
-Each tick it delivers every live robot's observation, collects commands and broadcasts, publishes
-ground truth and proximity events, puts the broadcasts through the channel model and integrates.
+Each tick it delivers every live robot's observation (`begin_tick`), collects commands and broadcasts,
+and finishes the tick (`finish_tick`: ground truth, proximity events, the channel model, integration),
+the same two functions the in-process simulator calls. Ground truth and events are published once the
+next tick's observations are out, off its critical path.
 
 - lockstep: tick k is integrated once every live robot's command and broadcast for k have arrived.
   The run is then the in-process simulation, message for message.
@@ -12,31 +14,27 @@ ground truth and proximity events, puts the broadcasts through the channel model
 
 from __future__ import annotations
 
-import argparse
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import zenoh
 
-from deploy.scenario import Scenario
-from deploy.simulate import initial_state
-from protocol.errors import DecodeError
-from protocol.keys import FleetKeys
-from protocol.messages import Broadcast, Command, Event, Truth
-from protocol.transport import (
+from formation.protocol.errors import DecodeError, Interrupted
+from formation.protocol.keys import FleetKeys
+from formation.protocol.messages import Broadcast, Command, Event, Truth
+from formation.protocol.stop import STOP
+from formation.protocol.transport import (
     DEFAULT_ENDPOINT,
-    Interrupted,
     ProcessInfo,
+    ZenohOptions,
     await_tokens,
     collect_info,
-    fleet_keys,
-    raise_on_signals,
+    open_session,
     serve_info,
-    zenoh_config,
 )
-from protocol.wire import (
+from formation.protocol.wire import (
     decode_broadcast,
     decode_command,
     encode_event,
@@ -45,53 +43,62 @@ from protocol.wire import (
     encode_stamp,
     encode_truth,
 )
-from world.model import LinkStats, Pending, Proximity, integrate, observe, proximity_events, transmit
+from formation.world.model import LinkStats, WorldConfig, begin_tick, finish_tick
 
-CLOCKS = ("lockstep", "realtime")
 COMMAND_HOLD = 0.1
 """Seconds of simulated time a robot's last command is held (realtime) before the world stops it."""
 WAKE_PERIOD = 0.1
+"""Seconds between the watcher's wake-ups of an idle world, to check for overdue commands."""
 STALL = 0.5
 """A gap this long between two turns of the watcher means the world process itself was stopped."""
-"""Seconds between the watcher's wake-ups of an idle world, to check for overdue commands."""
 LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
+TIMING_EVERY = 100
+"""Ticks per `world/timing` sample: the world's own measure of each robot's observation -> command latency."""
+
+
+@dataclass(frozen=True, slots=True)
+class WorldOptions:
+    """How the world process runs: its network, its clock, whom it waits for and when it fails a robot."""
+
+    zenoh: ZenohOptions
+    clock: str = "lockstep"
+    await_services: tuple[str, ...] = ()
+    start_timeout: float = 30.0
+    command_timeout: float = 2.0
 
 
 class World:
     """The world's state between messages; all physics and channel effects are the pure functions."""
 
-    def __init__(
-        self, scenario: Scenario, session: Any, keys: FleetKeys, clock: str, command_timeout: float = 2.0
-    ) -> None:
-        self.scenario, self.session, self.keys = scenario, session, keys
+    def __init__(self, config: WorldConfig, session: Any, keys: FleetKeys, clock: str, command_timeout: float) -> None:
+        self.config, self.session, self.keys = config, session, keys
+        self.params = config.params
+        self.ids = self.params.ids
         self.command_timeout = command_timeout
-        self.hold_ticks = max(1, round(COMMAND_HOLD / scenario.run.dt))
-        self.priorities = scenario.priorities
+        self.hold_ticks = max(1, round(COMMAND_HOLD / self.params.dt))
+        self.priorities = dict(zip(self.ids, self.params.priorities, strict=True))
         self.tick_started = self.run_started = self.last_check = time.perf_counter()
         self.heard_at: dict[str, float] = {}
-        self.params = scenario.world_params()
-        self.ids = scenario.ids
-        self.rng = np.random.default_rng(scenario.run.seed)
-        self.state = initial_state(scenario)
-        self.pending: Pending = {}
-        self.close: Proximity = frozenset()
+        self.rng = config.generator()
+        self.state = config.initial_state()
         self.lost: set[str] = set()
         self.commands: dict[str, Command] = {}
         self.broadcasts: dict[str, Broadcast] = {}
         self.fresh: dict[str, Broadcast] = {}
         self.stats = LinkStats(clock)
         self.published_at = 0.0
-        reliable: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-        self.obs_pubs = {rid: session.declare_publisher(keys.obs(rid), **reliable) for rid in self.ids}
-        self.truth_pub = session.declare_publisher(keys.truth, **reliable)
+        self.timing: list[tuple[int, str, float]] = []
+        blocking: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+        self.obs_pubs = {rid: session.declare_publisher(keys.obs(rid), **blocking) for rid in self.ids}
+        self.truth_pub = session.declare_publisher(keys.truth, **blocking)
 
     @property
     def tick(self) -> int:
         return self.state.tick
 
     def begin_tick(self) -> None:
-        observations, self.pending = observe(self.params, self.state, self.pending, self.rng)
+        observations, self.state = begin_tick(self.params, self.state, self.rng)
         stamp = encode_stamp(self.state.time(self.params.dt))
         self.published_at = self.tick_started = time.perf_counter()
         # Failed robots still get observations: a robot that answers in time again rejoins.
@@ -158,9 +165,11 @@ class World:
             self.stats.invalid += 1
 
     def _command(self, cmd: Command) -> None:
-        self.heard_at[cmd.id] = time.perf_counter()
+        now = self.heard_at[cmd.id] = time.perf_counter()
         if cmd.tick == self.tick:
-            self.stats.latencies.append(time.perf_counter() - self.published_at)
+            latency = now - self.published_at
+            self.stats.latencies.append(latency)
+            self.timing.append((cmd.tick, cmd.id, latency))
             self.rejoin(cmd.id)
         elif cmd.tick < self.tick:
             self.stats.late_commands += 1
@@ -179,48 +188,58 @@ class World:
                 return False
         return True
 
-    def end_tick(self) -> Truth:
-        """Integrate this tick; returns its ground truth, to publish once the next tick is under way."""
+    def end_tick(self) -> tuple[Truth, tuple[Event, ...]]:
+        """Integrate this tick; returns its ground truth and events, to publish once the next tick is under way."""
         k, dt = self.tick, self.params.dt
         t = self.state.time(dt)
-        applied: dict[str, tuple[float, float]] = {}
+        applied: list[tuple[float, float]] = []
         modes = []
         for i, rid in enumerate(self.ids):
             cmd = self.commands.get(rid)
             if rid in self.lost:
-                applied[rid] = (0.0, 0.0)
+                applied.append((0.0, 0.0))
                 modes.append("failed")
                 x, y, th = self.state.poses[i]
                 # What the others sense of a failed robot: where it stands, and that it is an obstacle.
                 self.fresh[rid] = Broadcast(rid, k, t, x, y, th, 0.0, 0.0, self.priorities[rid], "failed", ())
                 continue
             if cmd is None:
-                applied[rid] = (0.0, 0.0)
+                applied.append((0.0, 0.0))
                 modes.append("hold")
                 continue
             if cmd.tick != k:
                 self.stats.missed_ticks += 1
             if k - cmd.tick > self.hold_ticks:
                 # Like a motor controller's command watchdog: a stale command is not driven on blindly.
-                applied[rid] = (0.0, 0.0)
+                applied.append((0.0, 0.0))
                 modes.append("hold")
                 continue
-            applied[rid] = (cmd.v, cmd.omega)
+            applied.append((cmd.v, cmd.omega))
             modes.append(cmd.mode)
-        live = tuple(rid not in self.lost for rid in self.ids)
-        truth = Truth(k, t, self.ids, self.state.poses, tuple(applied[rid] for rid in self.ids), tuple(modes), live)
-        self.pending = transmit(self.params, self.pending, k, self.fresh, self.rng)
+        live = [rid not in self.lost for rid in self.ids]
+        done = finish_tick(self.params, self.state, applied, modes, live, self.fresh, self.rng)
         self.fresh = {}
-        self.state = integrate(self.params, self.state, applied)
+        self.state = done.state
         self.stats.ticks += 1
-        return truth
+        return done.truth, done.events
 
-    def publish_truth(self, truth: Truth) -> None:
+    def publish_truth(self, truth: Truth, events: tuple[Event, ...]) -> None:
         """Ground truth and proximity events of a finished tick: off the critical path of the next one."""
         self.truth_pub.put(encode_truth(truth), attachment=encode_stamp(truth.t))
-        events, self.close = proximity_events(self.params, truth.poses, truth.t, self.close)
         for e in events:
             self.publish_event(e)
+        if len(self.timing) >= TIMING_EVERY * len(self.ids):
+            self.publish_timing()
+
+    def publish_timing(self) -> None:
+        """The latencies measured since the last timing sample, on the world's own clock."""
+        if not self.timing:
+            return
+        ticks, robots, latencies = zip(*self.timing, strict=True)
+        doc = {"tick": list(ticks), "robot": list(robots), "latency": list(latencies)}
+        stamp = encode_stamp(self.state.time(self.params.dt))
+        self.session.put(self.keys.timing, encode_map("timing", doc), attachment=stamp)
+        self.timing = []
 
     def publish_event(self, e: Event) -> None:
         self.session.put(self.keys.event(e.kind, e.robot), encode_event(e), attachment=encode_stamp(e.t))
@@ -232,9 +251,9 @@ class _Watcher(threading.Thread):
     Polling (every 5 ms) instead of a blocking recv: a zenoh receiver cannot be closed under a blocked reader.
     """
 
-    def __init__(self, session: Any, keys: FleetKeys, world: World, period: float | None) -> None:
+    def __init__(self, session: Any, keys: FleetKeys, period: float | None) -> None:
         super().__init__(name="world-watcher", daemon=True)
-        self.world, self.period = world, period
+        self.period = period
         self.alive = session.liveliness().declare_subscriber(
             f"{keys.prefix}/alive/*", history=True, handler=zenoh.handlers.FifoChannel(1024)
         )
@@ -292,28 +311,28 @@ class _Watcher(threading.Thread):
         self.wake.undeclare()
 
 
-def run_world(scenario: Scenario, args: argparse.Namespace) -> int:
-    keys = fleet_keys(args)
-    raise_on_signals()
-    zcfg = zenoh_config(args, listen=[DEFAULT_ENDPOINT])
-    clock = args.clock
-    with zenoh.open(zcfg) as session:
+def run_world(config: WorldConfig, options: WorldOptions) -> int:
+    keys = options.zenoh.keys
+    ids = config.params.ids
+    with open_session(options.zenoh.config(listen=[DEFAULT_ENDPOINT])) as session:
         inbox = session.declare_subscriber(f"{keys.prefix}/robot/**", zenoh.handlers.FifoChannel(1 << 16))
         info = serve_info(session, keys, ProcessInfo.here("world", "world"))
         token = session.liveliness().declare_token(keys.service("world"))
-        world = World(scenario, session, keys, clock, args.command_timeout)
-        watcher = _Watcher(session, keys, world, scenario.run.dt if clock == "realtime" else None)
+        world = World(config, session, keys, options.clock, options.command_timeout)
+        watcher = _Watcher(session, keys, config.params.dt if options.clock == "realtime" else None)
         try:
-            wanted = {keys.alive(rid) for rid in scenario.ids} | {keys.service(s) for s in args.await_service or ()}
-            await_tokens(session, wanted, args.start_timeout, "world")
+            wanted = {keys.alive(rid) for rid in ids} | {keys.service(s) for s in options.await_services}
+            await_tokens(session, wanted, options.start_timeout, "world")
             roster = collect_info(session, keys)
             session.put(keys.roster, encode_map("roster", {"processes": roster}))
             watcher.start()
-            _loop(world, inbox, watcher, scenario.run.ticks, clock, "recorder" in (args.await_service or ()))
+            with STOP.interruptible():
+                _loop(world, inbox, watcher, config.ticks, options.clock, "recorder" in options.await_services)
+            world.publish_timing()
             session.put(keys.stats, encode_map("stats", world.stats.as_map()))
-            world.publish_event(Event("end", world.state.time(scenario.run.dt), "", f"{world.stats.ticks} ticks"))
+            world.publish_event(Event("end", world.state.time(config.params.dt), "", f"{world.stats.ticks} ticks"))
             end = encode_map("end", {"tick": world.tick})
-            for rid in scenario.ids:
+            for rid in ids:
                 session.put(keys.end(rid), end)
         except Interrupted:
             pass
@@ -347,7 +366,7 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, r
 
 
 def _advance(world: World, ticks: int) -> None:
-    truth = world.end_tick()
+    truth, events = world.end_tick()
     if world.tick < ticks:
         world.begin_tick()
-    world.publish_truth(truth)
+    world.publish_truth(truth, events)

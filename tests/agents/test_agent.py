@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.agent import AgentState, agent_step, peers_now, remember
-from protocol.messages import MODES, Broadcast, Observation
-from protocol.unicycle import arc_step
+from formation.agents.agent import AgentState, agent_step, peers_now, remember
+from formation.protocol.messages import MODES, Broadcast, Observation
+from formation.protocol.unicycle import arc_step
 from tests.conftest import scenario
 
 
@@ -79,5 +79,18 @@ def test_any_finite_observation_sequence_gives_finite_commands(steps) -> None:  
     for tick, (x, y, th, neighbours) in enumerate(steps):
         out = agent_step(cfg, state, Observation("F1", tick, tick * 0.01, x, y, th, tuple(neighbours)))
         state = out.state
+        # The laws themselves stay finite: the last-resort guard (which would stop the robot) never fires.
+        assert not [e for e in out.events if e.kind == "nonfinite_command"], out.events
         assert math.isfinite(out.command.v) and math.isfinite(out.command.omega)
         assert out.command.mode in MODES
+
+
+def test_a_non_finite_command_is_replaced_by_a_stop_and_said() -> None:
+    """The guard behind every law: positions near the float range overflow the VR law to inf."""
+    sc = scenario("column")
+    cfg = sc.agent_config("F1")
+    r = sc.robot("R")
+    leader = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead")
+    out = agent_step(cfg, AgentState(), Observation("F1", 1, 0.01, -1e308, 1e308, 0.0, (leader,)))
+    assert (out.command.v, out.command.omega) == (0.0, 0.0)
+    assert [e.kind for e in out.events if e.kind == "nonfinite_command"] == ["nonfinite_command"]

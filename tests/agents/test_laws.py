@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from agents.geometry import desired_slot, sat, tracking_error, vr_point
-from agents.laws import (
+from formation.agents.geometry import desired_slot, sat, tracking_error, vr_point
+from formation.agents.laws import (
     FlGains,
     LeaderPoint,
     LLGains,
@@ -22,8 +22,8 @@ from agents.laws import (
     vss_orientation,
     vss_vr,
 )
-from protocol.errors import ControlError, FormationError
-from protocol.unicycle import arc_step
+from formation.protocol.errors import ControlError
+from formation.protocol.unicycle import arc_step
 
 VSS = VssGains()
 
@@ -95,7 +95,23 @@ def test_vss_vr_refuses_a_degenerate_offset() -> None:
 def test_fl_vr_refuses_a_line_formation() -> None:
     with pytest.raises(ControlError, match="l != 0"):
         fl_vr((0.0, 0.0, 0.0), (1.0, 1.0, 0.0), (1.0, 0.0), 10.0, 0.0, FlGains())
-    assert issubclass(ControlError, FormationError) and issubclass(ControlError, ValueError)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_exact_equivalent_control_is_20_plus_the_missing_r_omega_term(seed: int) -> None:
+    """With K = Q = 0 the law is the equivalent control of (19). The printed (20) lacks r * omega_eq in v
+    (docs/derivations.md): for omega_r = 0 that is the term -v_r r sin(e_theta) / (|r| + l)."""
+    rng = np.random.default_rng(seed)
+    r, l = float(rng.uniform(-20, 20)), float(rng.uniform(0.5, 30))
+    pose_r = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
+    pose_i = (*rng.uniform(-50, 50, 2).tolist(), pose_r[2] + float(rng.uniform(-1.0, 1.0)))
+    v_r, w_r = float(rng.uniform(0.5, 3.0)), float(rng.uniform(-0.2, 0.2))
+    v, w = vss_vr(pose_i, pose_r, (v_r, w_r), r, l, VssGains(K=(0.0, 0.0), Q=(0.0, 0.0)))
+    e, ar = pose_i[2] - pose_r[2], abs(r)
+    v20 = v_r * (math.cos(e) - ar * e / (ar + l) * math.sin(e)) + w_r * r * r * e / (ar + l)
+    w20 = -v_r / (ar + l) * math.sin(e) + ar / (ar + l) * w_r
+    assert w == pytest.approx(w20, rel=1e-9, abs=1e-12)
+    assert v == pytest.approx(v20 + r * w20, rel=1e-9, abs=1e-12)
 
 
 def test_fl_vr_linearizes_the_vr_error() -> None:

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from agents.geometry import desired_slot
-from agents.supervisor import Peer, SupervisorParams, SupervisorState, decide
+from formation.agents.geometry import desired_slot
+from formation.agents.supervisor import Peer, SupervisorParams, SupervisorState, decide
 
 FRESH = SupervisorState()
 # The paper's rules: D = 3, d = 1, delta = 0.3 (unsafe at 8, clearance 11.3), no lookahead, no dwell.
@@ -20,8 +20,8 @@ def run(pose, offset, peers=(), state=FRESH, e_theta=0.0, priority=2, cmd=(2.5, 
 
 
 def test_thresholds_follow_the_paper() -> None:
-    assert P.unsafe_distance == 8.0
-    assert P.clearance == pytest.approx(11.3)
+    assert P.body.unsafe_distance == 2 * (3.0 + 1.0)
+    assert P.body.clearance == pytest.approx(2 * (3.0 + 1.0) + 3.0 + 0.3)
 
 
 def test_vr_when_nothing_is_near() -> None:

@@ -9,9 +9,17 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter, read_run, run_metadata
-from protocol.messages import Truth
-from protocol.wire import encode_truth
+from formation.analysis.log import (
+    PROCESS_METADATA,
+    RUN_METADATA,
+    SCENARIO_ATTACHMENT,
+    LogWriter,
+    NotALogError,
+    read_run,
+    run_metadata,
+)
+from formation.protocol.messages import Truth
+from formation.protocol.wire import encode_map, encode_truth
 
 IDS = ("R", "F1")
 
@@ -76,3 +84,32 @@ def test_the_writer_flushes_on_its_timer(tmp_path: Path) -> None:
     writer.maybe_flush()
     assert path.stat().st_size > before
     writer.finish()
+
+
+def test_the_writer_finishes_its_file_when_the_block_fails(tmp_path: Path) -> None:
+    path = tmp_path / "failed.mcap"
+    with pytest.raises(RuntimeError), LogWriter(path) as writer:
+        writer.write("formation/default/world/truth", encode_truth(truth(0)), 1, 0)
+        raise RuntimeError("the run broke")
+    log = read_run(path)
+    assert log.complete and [g.tick for g in log.truths] == [0]
+
+
+def test_a_file_that_is_not_an_mcap_is_named_as_such(tmp_path: Path) -> None:
+    text = tmp_path / "notes.mcap"
+    text.write_text("[run]\nduration = 1.0\n")
+    with pytest.raises(NotALogError, match="not an MCAP file"):
+        read_run(text)
+    with pytest.raises(NotALogError, match="no such file"):
+        read_run(tmp_path / "missing.mcap")
+
+
+def test_link_latencies_come_from_the_worlds_timing_samples(tmp_path: Path) -> None:
+    path = tmp_path / "timed.mcap"
+    timing = {"tick": [0, 0, 1], "robot": ["R", "F1", "R"], "latency": [0.001, 0.002, 0.003]}
+    with LogWriter(path) as writer:
+        writer.write("formation/default/world/timing", encode_map("timing", timing), 1, 0)
+        writer.write("formation/default/world/timing", b"\xc1", 2, 0)
+    log = read_run(path)
+    assert log.latencies == {"R": [0.001, 0.003], "F1": [0.002]}
+    assert log.answered == [(0, "R"), (0, "F1"), (1, "R")] and log.invalid == 1

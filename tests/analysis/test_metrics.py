@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analysis.metrics import MODE_CODE, MetricParams, Trajectory, summarize
+from formation.analysis.metrics import MODE_CODE, MetricParams, Trajectory, summarize
+from formation.protocol.body import Body
 
-PARAMS = MetricParams(D=3.0, d=1.0, tolerance=0.5)
+PARAMS = MetricParams(Body(D=3.0, d=1.0), tolerance=0.5)
 
 
 def straight(ticks: int, gaps: np.ndarray) -> Trajectory:

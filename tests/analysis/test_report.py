@@ -12,19 +12,22 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from analysis.foxglove import LOG_SCHEMA, LOG_TOPIC, SCENE_SCHEMA, SCENE_TOPIC
-from analysis.log import LogWriter, read_run
-from analysis.report import analyze
-from deploy.scenario import bundled
-from deploy.simulate import simulate
-from tests.conftest import Fleet, scenario
+from formation.analysis.foxglove import LOG_SCHEMA, LOG_TOPIC, SCENE_PERIOD, SCENE_SCHEMA, SCENE_TOPIC
+from formation.analysis.log import LogWriter, read_run
+from formation.analysis.report import analyze
+from formation.deploy.scenario import bundled
+from formation.deploy.simulate import simulate
+from tests.conftest import CLI, Fleet, scenario
 
+pytestmark = pytest.mark.process
 COLUMN = str(bundled("column"))
-SHORT = ("--set", "run.duration=30")
+DURATION = 30.0
+SHORT = ("--set", f"run.duration={DURATION:g}")
+TICKS = round(DURATION / scenario("column").run.dt)
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
 
 
 def doctor(path: object) -> subprocess.CompletedProcess[str]:
@@ -64,9 +67,19 @@ def test_analyze_gives_simulate_metrics_from_the_log_alone(logs: dict[str, objec
     assert {k: doc[k] for k in expected} == expected
     assert doc["log"]["complete"] and doc["log"]["truth_ticks_missing"] == 0
     truth_topics = [t for t in doc["channels"] if t.endswith("/world/truth")]
-    assert len(truth_topics) == 1 and doc["channels"][truth_topics[0]]["messages"] == 3000
-    assert [s["mode"] for s in doc["modes"]["F2"]] == ["hold", "ll_follower", "vr"]
-    assert doc["links"]["F1"]["unanswered_observations"] == 0 and doc["links"]["F1"]["latency"]["p50"] >= 0
+    assert len(truth_topics) == 1 and doc["channels"][truth_topics[0]]["messages"] == TICKS
+    # Each robot's mode timeline is the run of its own mode-switch events, one span more than switches.
+    switches = [e for e in read_run(logs[which]).events if e.kind == "mode"]  # type: ignore[arg-type]
+    for rid, spans in doc["modes"].items():
+        assert len(spans) == doc["robots"][rid]["mode_switches"] + 1
+        starts = [e.t for e in switches if e.robot == rid and not e.detail.startswith("hold -> hold")]
+        assert [s["from"] for s in spans[1:]] == pytest.approx(starts[: len(spans) - 1]), rid
+    link = doc["links"]["F1"]
+    assert link["unanswered_observations"] == 0
+    if which == "run":  # latency is the world's own measure; an in-process run has none
+        assert 0.0 < link["latency"]["p50"] <= link["latency"]["p99"]
+    else:
+        assert link["latency"] == {"p50": None, "p99": None}
 
 
 def test_analyze_lists_each_unsafe_and_contact_entry_with_the_modes(tmp_path: Path) -> None:
@@ -77,7 +90,7 @@ def test_analyze_lists_each_unsafe_and_contact_entry_with_the_modes(tmp_path: Pa
     assert done.returncode == 0, done.stderr
     doc = analyze(path)
     unsafe = [e for e in doc["events"] if e["kind"] == "unsafe"]
-    assert unsafe and unsafe[0]["pair"] == ["F1", "F2"] and unsafe[0]["distance"] < 8.0
+    assert unsafe and unsafe[0]["pair"] == ["F1", "F2"] and unsafe[0]["distance"] <= 8.0
     assert unsafe[0]["modes"]["F2"] in ("vr", "ll_follower")
     assert doc["contacts"] == len([e for e in doc["events"] if e["kind"] == "contact"]) == 0
     logged = [e for e in read_run(path).events if e.kind == "unsafe"]
@@ -88,9 +101,10 @@ def test_analyze_lists_each_unsafe_and_contact_entry_with_the_modes(tmp_path: Pa
 def test_verify_recomputes_every_command_and_names_the_first_divergence(logs: dict[str, object], which: str) -> None:
     ok = cli("verify", str(logs[which]))
     assert ok.returncode == 0, ok.stderr
-    assert "R 3000, F1 3000, F2 3000" in ok.stdout
+    assert f"R {TICKS}, F1 {TICKS}, F2 {TICKS}" in ok.stdout
     changed = cli("verify", str(logs[which]), "--set", "gains.vss.K=[0.6, 0.5]")
     assert changed.returncode == 1
+    # F1 holds at tick 0 (nothing heard yet) and tracks under the VSS law from tick 1, where K first acts.
     assert "DIVERGED at F1 tick 1: cmd.v" in changed.stderr
 
 
@@ -110,7 +124,7 @@ def test_a_truncated_log_is_analysed_and_repaired(logs: dict[str, object], tmp_p
     assert done.returncode == 0, done.stderr
     assert "warning: unfinished log" in done.stderr
     doc = json.loads(done.stdout)
-    assert not doc["log"]["complete"] and 0 < doc["ticks"] < 3000
+    assert not doc["log"]["complete"] and 0 < doc["ticks"] < TICKS
     fixed = tmp_path / "fixed.mcap"
     assert cli("repair", str(cut), "-o", str(fixed)).returncode == 0
     log = read_run(fixed)
@@ -130,29 +144,36 @@ def test_viewer_channels_follow_foxglove_schemas(logs: dict[str, object]) -> Non
         assert names == {SCENE_TOPIC: "foxglove.SceneUpdate", LOG_TOPIC: "foxglove.Log"}
         scenes = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=[SCENE_TOPIC])]
         logs_ = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=[LOG_TOPIC])]
-    assert len(scenes) == 300 and len(logs_) >= 4
+    run = read_run(logs["run"])  # type: ignore[arg-type]
+    assert len(scenes) == round(DURATION / SCENE_PERIOD)
+    assert len(logs_) == sum(1 for topic in run.counts if "/event/" in topic for _ in range(run.counts[topic]))
     for doc in scenes[:5] + scenes[-5:]:
         jsonschema.validate(doc, SCENE_SCHEMA)
     for doc in logs_:
         jsonschema.validate(doc, LOG_SCHEMA)
-    labels = [e["texts"][0]["text"] for e in scenes[50]["entities"]]
-    assert labels == ["R lead", "F1 vr", "F2 vr"]
+    # A scene's labels are each robot's id and the mode ground truth gives it at that instant.
+    scene = scenes[50]
+    stamp = scene["entities"][0]["timestamp"]
+    t = stamp["sec"] + stamp["nsec"] / 1e9
+    truth = next(g for g in run.truths if abs(g.t - t) < 1e-9)
+    labels = [e["texts"][0]["text"] for e in scene["entities"]]
+    assert labels == [f"{rid} {mode}" for rid, mode in zip(truth.ids, truth.modes, strict=True)]
 
 
 def test_export_adds_viewer_channels_to_a_plain_log(tmp_path: Path) -> None:
     plain = tmp_path / "plain.mcap"
-    writer = LogWriter(plain)
     sc = scenario("column", "run.duration=5")
-    writer.attach("scenario.toml", Path(COLUMN).read_bytes())
-    writer.metadata("run", {"scenario_source": COLUMN, "overrides": '["run.duration=5"]', "controller": ""})
-    simulate(sc, lambda key, data, t: writer.write(key, data, round(t * 1e9) + 1, round(t * 1e9)))
-    writer.finish()
+    with LogWriter(plain) as writer:
+        writer.attach("scenario.toml", Path(COLUMN).read_bytes())
+        writer.metadata("run", {"scenario_source": COLUMN, "overrides": '["run.duration=5"]', "controller": ""})
+        simulate(sc, lambda key, data, t: writer.write(key, data, round(t * 1e9) + 1, round(t * 1e9)))
     out = tmp_path / "viewer.mcap"
     done = cli("export", str(plain), "--foxglove", "-o", str(out))
     assert done.returncode == 0, done.stderr
     counts = read_run(out).counts
-    assert counts[SCENE_TOPIC] == 50 and counts["formation/default/world/truth"] == 500
-    assert analyze(out)["ticks"] == 500
+    assert counts[SCENE_TOPIC] == round(sc.run.duration / SCENE_PERIOD)
+    assert counts["formation/default/world/truth"] == sc.run.ticks
+    assert analyze(out)["ticks"] == sc.run.ticks
 
 
 def test_compare_prints_the_robustness_table(tmp_path: Path) -> None:
@@ -187,7 +208,7 @@ cfg.insert_json5("scouting/multicast/enabled", "false")
 cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
 n = 0
 with zenoh.open(cfg) as session:
-    sub = session.declare_subscriber("formation/**", zenoh.handlers.FifoChannel(1 << 18))
+    sub = session.declare_subscriber(f"formation/{sys.argv[2]}/**", zenoh.handlers.FifoChannel(1 << 18))
     print("ready", flush=True)
     quiet = time.monotonic() + 60
     while time.monotonic() < quiet:
@@ -201,7 +222,7 @@ print(n, flush=True)
 
 
 def test_replay_republishes_every_sample(logs: dict[str, object], fleet: Fleet, tmp_path: Path) -> None:
-    from protocol.transport import free_port
+    from formation.protocol.transport import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     script = tmp_path / "listen.py"
@@ -212,7 +233,25 @@ def test_replay_republishes_every_sample(logs: dict[str, object], fleet: Fleet, 
     replay = fleet.cli("replay", str(logs["sim"]), "--speed", "20", "--connect", endpoint, "--fleet", fleet.name)
     out, err = replay.communicate(timeout=120)
     assert replay.returncode == 0, err
-    expected = sum(n for topic, n in read_run(logs["sim"]).counts.items() if topic.startswith("formation/"))  # type: ignore[arg-type]
+    recorded = read_run(logs["sim"]).counts  # type: ignore[arg-type]
+    expected = sum(n for topic, n in recorded.items() if topic.startswith("formation/"))
     assert f"published {expected} samples" in out
     got, _ = listener.communicate(timeout=90)
+    # Recorded under formation/default/, replayed under the fleet given: the listener hears only that fleet.
     assert int(got.strip()) == expected
+
+
+def test_link_latency_is_measured_at_its_source_and_is_never_negative_under_load(fleet: Fleet, tmp_path: Path) -> None:
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    fleet.started.append(hog)  # type: ignore[arg-type]
+    log = tmp_path / "loaded.mcap"
+    run = fleet.cli("run", COLUMN, *SHORT, "--json", "--quiet", "--out", str(log), "--fleet", fleet.name)
+    _, err = run.communicate(timeout=300)
+    assert run.returncode == 0, err
+    # Both ends of each latency are the world's own clock (it publishes the observation, it receives the
+    # command), so a loaded core can delay them but never reorder them.
+    latencies = read_run(log).latencies
+    assert set(latencies) == {"R", "F1", "F2"} and all(len(v) == TICKS for v in latencies.values())
+    assert min(min(v) for v in latencies.values()) > 0.0
+    links = analyze(log)["links"]
+    assert all(0.0 < link["latency"]["p50"] <= link["latency"]["p99"] for link in links.values())

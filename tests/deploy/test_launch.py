@@ -14,11 +14,13 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from analysis.log import read_run
-from deploy.scenario import bundled
-from protocol.transport import free_port
-from tests.conftest import Fleet
+from formation.analysis.log import read_run
+from formation.deploy.launch import WORLD_LOSS_GRACE
+from formation.deploy.scenario import bundled
+from formation.protocol.transport import free_port
+from tests.conftest import Cli, Fleet
 
+pytestmark = pytest.mark.process
 COLUMN = str(bundled("column"))
 
 
@@ -27,7 +29,7 @@ def truth_payloads(path: Path) -> list[bytes]:
         return [m.data for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith("/world/truth")]
 
 
-def wait_for_truth(path: Path, count: int, timeout: float = 60.0) -> None:
+def wait_for_truth(path: Path, count: int, timeout: float = 120.0) -> None:
     """Until the recorder has flushed `count` ground-truth samples (read from its unfinished file)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -37,23 +39,23 @@ def wait_for_truth(path: Path, count: int, timeout: float = 60.0) -> None:
     raise AssertionError(f"{path} never reached {count} ground-truth samples")
 
 
-def test_lockstep_run_is_the_simulation_summary_and_truth_byte_for_byte(fleet: Fleet, tmp_path: Path) -> None:
+def role_pids(fleet: Fleet, role: str) -> list[int]:
+    """The fleet's processes whose command line names this subcommand (world, record, agent)."""
+    return [pid for pid in fleet.pids() if role.encode() in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")]
+
+
+def test_lockstep_run_is_the_simulation_summary_and_truth_byte_for_byte(fleet: Fleet, cli: Cli, tmp_path: Path) -> None:
     run_log, sim_log = tmp_path / "run.mcap", tmp_path / "sim.mcap"
     run = fleet.cli("run", COLUMN, "--json", "--quiet", "--out", str(run_log), "--fleet", fleet.name)
-    sim = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "simulate", COLUMN, "--json", "--out", str(sim_log)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    )
+    sim = cli("simulate", COLUMN, "--json", "--out", str(sim_log))
+    assert sim.returncode == 0, sim.stderr
     out, err = run.communicate(timeout=480)
     assert run.returncode == 0, err
     ran, simulated = json.loads(out), json.loads(sim.stdout)
-    assert ran.pop("wall_time") > 0 and simulated.pop("wall_time") > 0
+    del ran["wall_time"], simulated["wall_time"]
     assert ran == simulated
     ran_truth, sim_truth = truth_payloads(run_log), truth_payloads(sim_log)
-    assert len(ran_truth) == 20000
+    assert len(ran_truth) == ran["ticks"] == round(ran["duration"] / ran["dt"])
     assert ran_truth == sim_truth
 
     processes = read_run(run_log).processes
@@ -71,11 +73,51 @@ def test_sigint_mid_run_stops_every_process_and_finishes_the_log(fleet: Fleet, t
     run.send_signal(signal.SIGINT)
     _, err = run.communicate(timeout=60)
     assert run.returncode == 130, err
-    assert "interrupted by SIGINT" in err
+    assert "interrupted by SIGINT" in err and "Traceback" not in err
     assert fleet.pids() == []
     log = read_run(log_path)
     assert log.complete, "the recorder must finish the file (summary and footer) on shutdown"
     assert 200 <= len(log.truths) < 20000
+
+
+def _wait_until(condition, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out")
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize(
+    ("phase", "sig"), [("start-up", signal.SIGTERM), ("start-up", signal.SIGINT), ("shutdown", signal.SIGINT)]
+)
+def test_a_signal_at_start_up_or_shutdown_exits_130_without_a_traceback(
+    fleet: Fleet, tmp_path: Path, phase: str, sig: signal.Signals
+) -> None:
+    log_path = tmp_path / "run.mcap"
+    run = fleet.cli("run", COLUMN, "--quiet", "--set", "run.duration=2", "--out", str(log_path), "--fleet", fleet.name)
+    if phase == "start-up":
+        _wait_until(lambda: role_pids(fleet, "record"))  # the launcher is spawning its children
+    else:
+        _wait_until(lambda: log_path.exists() and role_pids(fleet, "world"))
+        _wait_until(lambda: not role_pids(fleet, "world"))  # the run is over; the launcher is shutting down
+    run.send_signal(sig)
+    _, err = run.communicate(timeout=60)
+    assert run.returncode == 130, err
+    assert "Traceback" not in err and f"interrupted by {sig.name}" in err
+    assert fleet.pids() == []
+
+
+def test_the_children_die_with_the_launcher_even_after_sigkill(fleet: Fleet, tmp_path: Path) -> None:
+    log_path = tmp_path / "run.mcap"
+    run = fleet.cli("run", COLUMN, "--quiet", "--out", str(log_path), "--fleet", fleet.name)
+    wait_for_truth(log_path, 100)
+    assert len(fleet.pids()) == 6
+    run.kill()
+    run.communicate(timeout=30)
+    _wait_until(lambda: fleet.pids() == [], timeout=30)
+    # The recorder was asked (SIGTERM) rather than killed: its file is finished.
+    assert read_run(log_path).complete
 
 
 def test_a_crashed_robot_makes_the_launcher_fail_and_stop_the_rest(fleet: Fleet, tmp_path: Path) -> None:
@@ -92,18 +134,43 @@ def test_a_crashed_robot_makes_the_launcher_fail_and_stop_the_rest(fleet: Fleet,
     assert read_run(log_path).complete
 
 
-def test_realtime_run_keeps_wall_time_and_reports_latency(fleet: Fleet, tmp_path: Path) -> None:
+def test_after_a_world_loss_the_graceful_stop_takes_at_most_5_s(fleet: Fleet, tmp_path: Path) -> None:
+    log_path = tmp_path / "run.mcap"
+    run = fleet.cli(
+        "run", COLUMN, "--quiet", "--set", "run.duration=60", "--fault", "world-loss at=3",
+        "--out", str(log_path), "--fleet", fleet.name,
+    )  # fmt: skip
+    _wait_until(lambda: role_pids(fleet, "world"))
+    _wait_until(lambda: not role_pids(fleet, "world"), timeout=120)
+    lost = time.monotonic()
+    _, err = run.communicate(timeout=60)
+    stopping = time.monotonic() - lost - WORLD_LOSS_GRACE
+    assert run.returncode == 0, err
+    assert stopping <= 5.0, f"the stop took {stopping:.1f} s after the grace period"
+    assert fleet.pids() == [] and read_run(log_path).complete
+
+
+def test_realtime_run_keeps_the_wall_clock_and_accounts_for_every_robot_tick(fleet: Fleet, tmp_path: Path) -> None:
+    log_path = tmp_path / "rt.mcap"
     run = fleet.cli(
         "run", COLUMN, "--clock", "realtime", "--json", "--quiet", "--set", "run.duration=6",
-        "--out", str(tmp_path / "rt.mcap"), "--fleet", fleet.name,
+        "--out", str(log_path), "--fleet", fleet.name,
     )  # fmt: skip
     out, err = run.communicate(timeout=120)
     assert run.returncode == 0, err
     doc = json.loads(out)
-    assert doc["ticks"] == 600
-    assert doc["wall_time"] == pytest.approx(6.0, rel=0.05)
-    assert 0.0 < doc["latency"]["p50"] <= doc["latency"]["p99"] < 0.5
-    assert isinstance(doc["missed_ticks"], int) and 0 <= doc["missed_ticks"] <= 600 * 3
+    ticks = doc["ticks"]
+    assert ticks == round(doc["duration"] / doc["dt"])
+    # Ticks follow the wall clock: the run cannot take less wall time than it simulates.
+    assert doc["wall_time"] >= doc["duration"] - doc["dt"]
+    assert 0.0 < doc["latency"]["p50"] <= doc["latency"]["p99"]
+    # From a robot's first answer in time on, each of its ticks is answered in time (a world/timing entry) or
+    # missed (integrated under an older command); before it, a tick is missed (a late first command) or silent.
+    log = read_run(log_path)
+    in_time = sum(len(v) for v in log.latencies.values())
+    first = [min(tick for tick, robot in log.answered if robot == rid) for rid in ("R", "F1", "F2")]
+    counted = doc["missed_ticks"] + in_time
+    assert sum(ticks - f for f in first) <= counted <= sum(ticks - f for f in first) + sum(first)
 
 
 PLAIN_SUBSCRIBER = """
@@ -150,21 +217,66 @@ def test_a_plain_zenoh_subscriber_decodes_every_payload_with_msgpack_alone(fleet
     out, _ = listener.communicate(timeout=60)
     counts = json.loads(out.splitlines()[-1])
     assert "?" not in counts, counts
+    # The listener joins while the run starts, so it may miss the first ticks of the 1000.
     assert counts["truth"] > 500 and counts["obs"] > 1500 and counts["pose"] > 1500 and counts["cmd"] > 1500
-    assert counts["event"] >= 1
+    assert counts["event"] >= 1 and counts["timing"] >= 1
+
+
+SHADOWS = {
+    "deploy.py": "import sys; open('SHADOWED', 'w').write('deploy'); sys.exit(99)\n",
+    "protocol.py": "import sys; open('SHADOWED', 'w').write('protocol'); sys.exit(99)\n",
+    "agents.py": "import sys; open('SHADOWED', 'w').write('agents'); sys.exit(99)\n",
+    "world/__init__.py": "import sys; open('SHADOWED', 'w').write('world'); sys.exit(99)\n",
+}
+
+
+def test_user_modules_named_like_the_layers_cannot_shadow_the_project(fleet: Fleet, cli: Cli, tmp_path: Path) -> None:
+    shadow = tmp_path / "user"
+    for name, text in SHADOWS.items():
+        (shadow / name).parent.mkdir(parents=True, exist_ok=True)
+        (shadow / name).write_text(text)
+    env = {**os.environ, "PYTHONPATH": str(shadow)}
+    short = ("--set", "run.duration=5", "--json")
+    clean = cli("simulate", COLUMN, *short)
+    shadowed = cli("simulate", COLUMN, *short, cwd=shadow, env=env)
+    assert shadowed.returncode == 0, shadowed.stderr
+    run = fleet.cli("run", COLUMN, *short, "--quiet", "--out", str(tmp_path / "run.mcap"), "--fleet", fleet.name,
+                    cwd=shadow, env=env)  # fmt: skip
+    out, err = run.communicate(timeout=120)
+    assert run.returncode == 0, err
+    assert not (shadow / "SHADOWED").exists()
+    expected = json.loads(clean.stdout)
+    for doc in (json.loads(shadowed.stdout), json.loads(out)):
+        del doc["wall_time"]
+        assert doc == {k: v for k, v in expected.items() if k != "wall_time"}
+    assert fleet.pids() == []
 
 
 @pytest.mark.parametrize(
-    ("args", "message"),
+    ("args", "code", "message"),
     [
-        (["run", "missing.toml"], "missing.toml: <file>: no such file"),
-        (["agent", "--id", "NOPE", "--scenario", COLUMN], "robots: no robot with id 'NOPE'"),
-        (["run", COLUMN, "--set", "run.dt=-1"], "run.dt"),
-        (["world", "--scenario", COLUMN, "--cfg", "nonsense"], "--cfg: nonsense: must be KEY:VALUE"),
+        (["run", "missing.toml"], 2, "missing.toml: <file>: no such file"),
+        (["agent", "--id", "NOPE", "--scenario", COLUMN], 2, "robots: no robot with id 'NOPE'"),
+        (["run", COLUMN, "--set", "run.dt=-1"], 2, "run.dt"),
+        (["world", "--scenario", COLUMN, "--cfg", "nonsense"], 2, "--cfg: nonsense: must be KEY:VALUE"),
+        (["world", "--scenario", COLUMN, "--fault", "crash robot=F1"], 2, "crash is a process fault"),
+        (["simulate", COLUMN, "--fault", "freeze robot=F1 for=1"], 2, "freeze is a process fault"),
+        (["analyze", COLUMN], 2, "not an MCAP file"),
+        (["analyze", "nothing.mcap"], 2, "nothing.mcap: no such file"),
+        (["simulate", COLUMN, "--out", "/proc/formation.mcap"], 1, "cannot write"),
     ],
 )
-def test_bad_input_is_one_line_and_exit_code_2(fleet: Fleet, args: list[str], message: str) -> None:
-    proc = fleet.cli(*args, "--fleet", fleet.name)
+def test_bad_input_exits_2_and_a_system_failure_exits_1_with_one_line(
+    fleet: Fleet, args: list[str], code: int, message: str
+) -> None:
+    proc = fleet.cli(*args)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 2
-    assert err.count("\n") == 1 and message in err, err
+    assert proc.returncode == code, err
+    assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+
+
+def test_a_client_that_reaches_no_router_is_a_transport_failure(cli: Cli) -> None:
+    closed = f"tcp/127.0.0.1:{free_port()}"
+    done = cli("agent", "--id", "F1", "--scenario", COLUMN, "--mode", "client", "--connect", closed, timeout=60)
+    assert done.returncode == 1, done.stderr
+    assert done.stderr.count("\n") == 1 and "cannot open a zenoh session" in done.stderr

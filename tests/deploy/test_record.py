@@ -7,12 +7,13 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
 from mcap.exceptions import McapError
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
-from analysis.log import FLUSH_INTERVAL, read_run
-from deploy.scenario import bundled
+from formation.analysis.log import FLUSH_INTERVAL, read_run
+from formation.deploy.scenario import bundled
 from tests.conftest import Fleet
 from tests.deploy.test_launch import wait_for_truth
 
@@ -29,6 +30,7 @@ def last_log_time(path: Path) -> int:
     return last
 
 
+@pytest.mark.process
 def test_kill_9_of_the_recorder_loses_at_most_one_flush_interval(fleet: Fleet, tmp_path: Path) -> None:
     log_path = tmp_path / "run.mcap"
     run = fleet.cli(

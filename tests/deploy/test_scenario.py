@@ -2,19 +2,19 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from deploy.scenario import bundled, load_scenario
-from protocol.errors import FormationError, ScenarioError
+from formation.deploy.scenario import bundled, bundled_names, load_scenario
+from formation.protocol.body import Body
+from formation.protocol.errors import ScenarioError
+from tests.conftest import Cli
 
 COLUMN = bundled("column").read_text()
 
 
-@pytest.mark.parametrize("name", ["column", "line", "robustness", "swarm30"])
+@pytest.mark.parametrize("name", bundled_names())
 def test_bundled_scenarios_load(name: str) -> None:
     sc = load_scenario(bundled(name))
     assert sc.leader.priority == min(r.priority for r in sc.robots)
@@ -22,7 +22,7 @@ def test_bundled_scenarios_load(name: str) -> None:
 
 def test_paper_parameters() -> None:
     sc = load_scenario(bundled("column"))
-    assert (sc.supervisor.D, sc.supervisor.d, sc.supervisor.delta) == (3.0, 1.0, 0.3)
+    assert sc.body == Body(D=3.0, d=1.0, delta=0.3)
     assert sc.vss.K == (0.5, 0.5) and sc.vss.Q == (0.01, 0.01) and sc.vss.epsilon == 0.01
     assert (sc.orientation.lam, sc.orientation.eta1, sc.orientation.eta2) == (0.01, 0.005, 0.05)
     assert sc.ll.H == (0.1, 0.1) and sc.ll.Lambda == (0.6, 0.6)
@@ -128,14 +128,12 @@ def test_bad_override_and_bad_toml(tmp_path: Path) -> None:
         load_scenario(write_case(tmp_path, "[run\nduration = 1"))
     with pytest.raises(ScenarioError, match="no such file"):
         load_scenario(tmp_path / "missing.toml")
-    assert issubclass(ScenarioError, FormationError) and issubclass(ScenarioError, ValueError)
 
 
-def test_cli_prints_one_line_and_exits_2(tmp_path: Path) -> None:
+@pytest.mark.process
+def test_cli_prints_one_line_and_exits_2(tmp_path: Path, cli: Cli) -> None:
     path = write_case(tmp_path, patched("[body]\nD = -3.0"))
-    proc = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "simulate", str(path)], capture_output=True, text=True, timeout=60
-    )
+    proc = cli("simulate", str(path), timeout=60)
     assert proc.returncode == 2
     assert proc.stdout == ""
     lines = proc.stderr.strip().splitlines()
@@ -145,13 +143,13 @@ def test_cli_prints_one_line_and_exits_2(tmp_path: Path) -> None:
 
 
 def test_omitted_sections_take_the_dataclass_defaults(tmp_path: Path) -> None:
-    from agents.laws import FlGains, LLGains, OrientationGains, VssGains
-    from agents.supervisor import SupervisorParams
+    from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
+    from formation.agents.supervisor import SupervisorParams
 
     text = COLUMN.split("[gains.vss]")[0] + "[[robots]]" + COLUMN.split("[[robots]]", 1)[1]
     sc = load_scenario(write_case(tmp_path, text))
     assert (sc.vss, sc.orientation, sc.ll, sc.fl) == (VssGains(), OrientationGains(), LLGains(), FlGains())
-    assert sc.supervisor == SupervisorParams(D=3.0, d=1.0, delta=0.3)
+    assert sc.supervisor == SupervisorParams(body=Body(D=3.0, d=1.0, delta=0.3))
 
 
 def test_fault_tables_and_the_fault_flag_give_the_same_plan(tmp_path: Path) -> None:
@@ -207,3 +205,22 @@ def test_bad_faults_name_the_key(spec: str, key: str, problem: str) -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario(bundled("column"), faults=[spec])
     assert info.value.key == key and problem in info.value.problem
+
+
+def test_robots_that_start_overlapping_are_rejected_with_the_pair_and_distance() -> None:
+    # F1 5.9 m from R, under 2D = 6 m.
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), ["robots.F1.pose=[94.1, 0.0, 0.0]"])
+    assert info.value.key == "robots[F1].pose"
+    assert "5.900 m from R" in info.value.problem and "2D = 6 m" in info.value.problem
+    # At exactly 2D the bodies touch but do not overlap: accepted.
+    load_scenario(bundled("column"), ["robots.F1.pose=[94.0, 0.0, 0.0]"])
+
+
+def test_paper_rules_turn_every_extension_off_and_refuse_to_mix() -> None:
+    sup = load_scenario(bundled("column"), ["supervisor.rules=paper"]).supervisor
+    assert (sup.lookahead, sup.min_dwell, sup.release_margin) == (0.0, 0.0, 0.0)
+    assert sup.orientation_exit == sup.orientation_enter
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), ["supervisor.rules=paper", "supervisor.lookahead=1.0"])
+    assert info.value.key == "supervisor.lookahead" and "rules = 'paper'" in info.value.problem

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from agents.geometry import sat
-from agents.laws import sliding_surface
-from analysis.metrics import MODE_CODE
-from deploy.simulate import SimResult, simulate
-from tests.conftest import scenario
+from formation.agents.geometry import sat
+from formation.agents.laws import sliding_surface
+from formation.analysis.metrics import MODE_CODE
+from formation.deploy.simulate import SimResult, simulate
+from tests.conftest import Cli, scenario
 
 
 @pytest.fixture(scope="module")
@@ -96,33 +94,21 @@ def test_robustness_vss_fluctuates_less_than_fl_at_matched_gain() -> None:
     assert abs(vss["dy"]["mean"] - 10.0) < abs(fl["dy"]["mean"] - 10.0)
 
 
-def test_thirty_robots_run() -> None:
-    result = simulate(scenario("swarm30", "run.duration=3"))
-    doc = result.summary()
-    assert len(doc["robots"]) == 30 and doc["ticks"] == 300
-    assert np.isfinite(result.commands).all()
+def test_every_follower_of_thirty_hears_the_reference_after_one_exchange() -> None:
+    """Decentralised start: a follower holds only until the first broadcast arrives (one tick)."""
+    result = simulate(scenario("swarm30", "run.duration=0.5"))
+    traj = result.trajectory
+    hold = MODE_CODE["hold"]
+    followers = [k for k, rid in enumerate(traj.ids) if rid in traj.offsets]
+    assert len(followers) == 29
+    assert (traj.modes[0, followers] == hold).all()
+    assert not (traj.modes[1:, followers] == hold).any()
 
 
-def test_cli_json_document_has_the_documented_fields() -> None:
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "simulate",
-            str(scenario("line").source),
-            "--json",
-            "--window",
-            "50",
-            "100",
-            "--set",
-            "run.duration=100",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=True,
-    )
+@pytest.mark.process
+def test_cli_json_document_has_the_documented_fields(cli: Cli) -> None:
+    proc = cli("simulate", "line", "--json", "--window", "50", "100", "--set", "run.duration=100", timeout=120)
+    assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert set(doc) == {
         "scenario",
@@ -141,13 +127,38 @@ def test_cli_json_document_has_the_documented_fields() -> None:
         "robots",
         "steady",
     }
-    assert doc["duration"] == 100.0 and doc["ticks"] == 10000 and doc["scenario"] == "line"
+    assert doc["duration"] == 100.0 and doc["ticks"] == round(100.0 / doc["dt"]) and doc["scenario"] == "line"
     assert set(doc["robots"]["F2"]) == {"final_error", "settling_time", "mode_switches", "modes_used", "status"}
     assert set(doc["steady"]["F1"]) == {"dx", "dy", "dtheta"}
 
 
 @pytest.mark.parametrize(("name", "mode"), [("column", "ll_follower"), ("line", "ll_rear")])
 def test_the_paper_rules_alone_also_reproduce_section_5_1(name: str, mode: str) -> None:
-    doc = simulate(scenario(name, "supervisor.lookahead=0", "supervisor.min_dwell=0")).summary()
+    sc = scenario(name, "supervisor.rules=paper")
+    sup = sc.supervisor
+    assert (sup.lookahead, sup.min_dwell, sup.release_margin) == (0.0, 0.0, 0.0)
+    assert sup.orientation_exit == sup.orientation_enter
+    doc = simulate(sc).summary()
     assert doc["contacts"] == 0 and doc["converged"]
     assert mode in doc["robots"]["F2"]["modes_used"]
+
+
+@pytest.mark.parametrize(("gap", "unsafe"), [(8.0, True), (8.0 + 1e-9, False)])
+def test_at_exactly_2_d_plus_d_the_switch_the_unsafe_time_and_the_events_agree(gap: float, unsafe: bool) -> None:
+    """(9) is one rule, rho <= 2(D + d), for the supervisor, the world's events, the metrics and analyze."""
+    from formation.analysis.metrics import MetricParams
+    from formation.analysis.report import proximity_entries
+
+    # R stands still and F1 holds at tick 0, so at tick 1 F1 sees R exactly `gap` away.
+    sc = scenario(
+        "column", "supervisor.rules=paper", "run.duration=0.05", "robots.R.velocity=[0.0, 0.0]",
+        f"robots.F1.pose=[{100.0 - gap!r}, 0.0, 0.0]",
+    )  # fmt: skip
+    assert sc.body.unsafe_distance == 8.0
+    result = simulate(sc)
+    f1 = result.trajectory.ids.index("F1")
+    switched = result.trajectory.modes[1, f1] == MODE_CODE["ll_reference"]
+    world_events = [e for e in result.events if e.kind == "unsafe" and e.t == 0.0 and "R-F1" in e.detail]
+    summary = result.summary()
+    analysed = [e for e in proximity_entries(result.trajectory, MetricParams.of(sc)) if e["kind"] == "unsafe"]
+    assert switched == bool(world_events) == (summary["unsafe_time"] > 0) == bool(analysed) == unsafe

@@ -8,24 +8,27 @@ import json
 import pytest
 import zenoh
 
-from protocol.errors import ScenarioError
-from protocol.keys import FleetKeys
-from protocol.transport import (
+from formation.protocol.errors import ScenarioError, TransportError
+from formation.protocol.keys import FleetKeys
+from formation.protocol.transport import (
     ProcessInfo,
-    TransportError,
+    ZenohOptions,
     add_zenoh_flags,
     await_tokens,
     collect_info,
     free_port,
     serve_info,
-    zenoh_config,
 )
 
 
-def flags(*argv: str) -> argparse.Namespace:
+def flags(*argv: str) -> ZenohOptions:
     parser = argparse.ArgumentParser()
     add_zenoh_flags(parser)
-    return parser.parse_args(argv)
+    return ZenohOptions.from_args(parser.parse_args(argv))
+
+
+def zenoh_config(options: ZenohOptions, **defaults: list[str]) -> zenoh.Config:
+    return options.config(**defaults)
 
 
 def setting(cfg: zenoh.Config, key: str) -> object:

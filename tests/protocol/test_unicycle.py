@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from protocol.unicycle import arc_step, wrap_angle
+from formation.protocol.unicycle import arc_step, wrap_angle
 
 
 def closed_form(x: float, y: float, th: float, v: float, w: float, t: float) -> tuple[float, float, float]:

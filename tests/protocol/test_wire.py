@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.errors import DecodeError
-from protocol.keys import FleetKeys
-from protocol.messages import Broadcast, Command, Event, Observation, Truth
-from protocol.wire import (
+from formation.protocol.errors import DecodeError
+from formation.protocol.keys import FleetKeys
+from formation.protocol.messages import Broadcast, Command, Event, Observation, Truth
+from formation.protocol.wire import (
     decode_broadcast,
     decode_command,
     decode_event,

@@ -5,9 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.messages import Broadcast
-from world.faults import Fault
-from world.model import ChannelParams, WorldParams, WorldState, observe, transmit
+from formation.protocol.errors import ScenarioError
+from formation.protocol.messages import Broadcast
+from formation.world.faults import (
+    CHANNEL_KINDS,
+    KINDS,
+    PROCESS_KINDS,
+    Fault,
+    fault_table,
+    parse_plan,
+    refuse_process_faults,
+)
+from formation.world.model import ChannelParams, WorldParams, WorldState, observe, transmit
 
 IDS = ("A", "B", "C")
 POSES = ((0.0, 0.0, 0.0), (5.0, 0.0, 0.0), (10.0, 0.0, 0.0))
@@ -83,3 +92,41 @@ def test_a_plan_without_active_faults_draws_nothing_from_the_generator() -> None
     rng = np.random.default_rng(9)
     transmit(params, {}, 0, sent(0), rng)
     assert rng.random() == np.random.default_rng(9).random()
+
+
+PLAN = [
+    "loss p=0.2 link=A-B",
+    "latency delay=0.1 jitter=0.01 at=5 until=9",
+    "duplicate p=0.5 robot=C",
+    "reorder p=0.3",
+    "range range=12",
+    "partition groups=A,B|C",
+    "noise sigma=0.5,0.5,0.01 at=1 until=2",
+    "crash robot=A at=50",
+    "freeze robot=B at=3 for=2",
+    "restart robot=A at=60",
+    "leader-loss at=20",
+    "world-loss at=10 for=5",
+    "recorder-loss at=30",
+]
+
+
+@pytest.mark.parametrize("spec", PLAN)
+def test_every_kind_reads_back_from_its_own_description(spec: str) -> None:
+    (fault,) = parse_plan([fault_table(spec)], "--fault", IDS)
+    (again,) = parse_plan([fault_table(fault.describe())], "--fault", IDS)
+    assert again == fault and fault.kind == spec.split()[0]
+
+
+def test_every_kind_is_declared_once_and_acts_in_one_place() -> None:
+    assert set(KINDS) == {spec.split()[0] for spec in PLAN}
+    assert set(CHANNEL_KINDS) | set(PROCESS_KINDS) == set(KINDS) and not set(CHANNEL_KINDS) & set(PROCESS_KINDS)
+    for kind in KINDS.values():
+        assert kind.summary and {key.field for key in kind.keys} <= set(Fault.__dataclass_fields__)
+
+
+def test_an_in_process_run_refuses_process_faults() -> None:
+    (crash,) = parse_plan([fault_table("crash robot=A")], "--fault", IDS)
+    with pytest.raises(ScenarioError, match="crash is a process fault"):
+        refuse_process_faults((Fault("loss", p=0.1), crash), "simulate")
+    refuse_process_faults((Fault("loss", p=0.1),), "simulate")

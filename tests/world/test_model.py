@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from protocol.messages import Broadcast
-from protocol.unicycle import arc_step
-from world.model import (
+from formation.protocol.body import Body
+from formation.protocol.messages import Broadcast
+from formation.protocol.unicycle import arc_step
+from formation.world.model import (
     ChannelParams,
     Perturbation,
     WorldParams,
@@ -30,10 +31,10 @@ def in_flight(params: WorldParams, state: WorldState, heard: dict[str, Broadcast
     return transmit(params, {}, state.tick - 1, heard, rng)
 
 
-def test_integrate_is_the_exact_arc_and_a_missing_command_stands_still() -> None:
+def test_integrate_is_the_exact_arc_and_a_zero_command_stands_still() -> None:
     params = WorldParams(("A", "B"), 0.1)
     state = WorldState(3, ((0.0, 0.0, 0.0), (5.0, 5.0, 1.0)))
-    new = integrate(params, state, {"A": (2.0, 0.5)})
+    new = integrate(params, state, [(2.0, 0.5), (0.0, 0.0)])
     assert new.tick == 4
     assert new.poses[0] == pytest.approx(arc_step(0.0, 0.0, 0.0, 2.0, 0.5, 0.1))
     assert new.poses[1] == (5.0, 5.0, 1.0)
@@ -106,7 +107,7 @@ def test_loss_drops_each_link_with_its_probability(p: float) -> None:
 
 
 def test_proximity_events_fire_once_on_entry_per_level() -> None:
-    params = WorldParams(("A", "B"), 0.01, contact_distance=6.0, unsafe_distance=8.0)
+    params = WorldParams(("A", "B"), 0.01, body=Body(D=3.0, d=1.0))
     far, unsafe, contact = (
         ((0.0, 0.0, 0.0), (9.0, 0.0, 0.0)),
         ((0.0, 0.0, 0.0), (7.0, 0.0, 0.0)),

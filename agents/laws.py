@@ -52,7 +52,8 @@ class FlGains:
     """Proportional gains of the feedback-linearization baselines ([12] VR tracking, [6] l-l).
 
     The paper gives none. k defaults to 1.5 = K + Q/epsilon, the slope of the VSS reaching law inside its
-    boundary layer, so that both VR laws have the same small-signal closed-loop pole.
+    boundary layer (the same small-signal pole); outside it, where the VSS law spends Section 5.2's window,
+    its slope is K = 0.5 (docs/derivations.md).
     """
 
     k: Vec2 = (1.5, 1.5)

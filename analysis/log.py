@@ -28,6 +28,7 @@ from mcap.writer import CompressionType, Writer
 
 from formation.protocol.errors import FormationError, InputError
 from formation.protocol.messages import Event, Truth
+from formation.protocol.stop import STOP
 from formation.protocol.wire import decode_event, decode_truth
 
 PROFILE = "formation"
@@ -160,10 +161,11 @@ class LogWriter:
         if self._finished:
             return
         self._finished = True
-        try:
-            self._writer.finish()
-        finally:
-            self._stream.close()
+        with STOP.shielded():
+            try:
+                self._writer.finish()
+            finally:
+                self._stream.close()
 
 
 def run_metadata(

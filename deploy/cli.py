@@ -92,8 +92,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     path = _scenario_path(args)
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     refuse_process_faults(scenario.faults, "simulate")
-    with STOP.interruptible():
-        result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
+    result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
     _print_summary(result.summary(window), args.json)
     return 0
 
@@ -372,8 +371,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise ScenarioError("--trials", "N", f"must be at least 1, got {args.trials}")
     path = _scenario_path(args)
     refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
-    with STOP.interruptible():
-        doc = sweep(path, axes, args.trials, args.set or ())
+    doc = sweep(path, axes, args.trials, args.set or ())
     png = heatmap(doc, axes, Path(args.out))
     if args.json:
         print(json.dumps(_jsonable({**doc, "heatmap": str(png)})))
@@ -434,6 +432,8 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation", description=__doc__)
+    # Commands that compute and may be abandoned at any point; the process commands manage their own waits.
+    parser.set_defaults(interruptible=True)
     sub = parser.add_subparsers(dest="command", required=True)
 
     def command(name: str, help: str, *parents: str) -> argparse.ArgumentParser:
@@ -455,7 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", metavar="FILE.mcap", help="log file (default: runs/<timestamp>.mcap)")
     run.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
     run.add_argument("--quiet", action="store_true", help="no live progress line")
-    run.set_defaults(handler=_cmd_run)
+    run.set_defaults(handler=_cmd_run, interruptible=False)
 
     swp = command("sweep", "contact-free and converged rates over a grid of channel faults", "scenario", "edits")
     swp.add_argument("--vary", action="append", required=True, metavar="KIND.KEY=V1,V2,...", help="a grid axis")
@@ -501,14 +501,14 @@ def build_parser() -> argparse.ArgumentParser:
     rpl.add_argument("log")
     rpl.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast)")
     rpl.add_argument("--warmup", type=float, default=0.5, help="seconds to let subscribers connect first")
-    rpl.set_defaults(handler=_cmd_replay, fleet=None)
+    rpl.set_defaults(handler=_cmd_replay, fleet=None, interruptible=False)
 
     agent = command("agent", "run one robot: observations in, command and broadcast out", "edits", "controller",
                     "start", "zenoh")  # fmt: skip
     agent.add_argument("--id", required=True, help="the robot's id in the scenario")
     agent.add_argument("--scenario", required=True, help="scenario TOML file")
     agent.add_argument("--world-timeout", type=float, default=3.0, help="seconds without observations before v = 0")
-    agent.set_defaults(handler=_cmd_agent)
+    agent.set_defaults(handler=_cmd_agent, interruptible=False)
 
     world = command("world", "run the world: physics, channel model, ground truth", "edits", "faults", "clock",
                     "start", "zenoh")  # fmt: skip
@@ -516,13 +516,13 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument(
         "--command-timeout", type=float, default=2.0, help="seconds without a command before a robot is failed"
     )
-    world.set_defaults(handler=_cmd_world)
+    world.set_defaults(handler=_cmd_world, interruptible=False)
 
     rec = command("record", "record every sample of the fleet to MCAP", "edits", "controller", "faults", "zenoh")
     rec.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
     rec.add_argument("--scenario", help="scenario file to attach to the log")
     rec.add_argument("--clock", default="", help="the world's clock, noted in the log's metadata")
-    rec.set_defaults(handler=_cmd_record)
+    rec.set_defaults(handler=_cmd_record, interruptible=False)
     return parser
 
 
@@ -533,7 +533,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Started by `formation run`: end with it. The recorder is asked to finish its file, the rest just stop.
     follow_parent(signal.SIGTERM if args.command == "record" else signal.SIGKILL)
     try:
-        code: int = args.handler(args)
+        if args.interruptible:
+            with STOP.interruptible():
+                code: int = args.handler(args)
+        else:
+            code = args.handler(args)
     except FormationError as exc:
         said = f"interrupted by {exc}" if exc.exit_code == 130 else f"error: {exc}"
         print(f"formation: {said}", file=sys.stderr)

@@ -49,6 +49,15 @@ class StopFlag:
         finally:
             self._interruptible -= 1
 
+    @contextmanager
+    def shielded(self) -> Iterator[None]:
+        """A region a signal must not cut short (finishing a file), even inside an interruptible one."""
+        saved, self._interruptible = self._interruptible, 0
+        try:
+            yield
+        finally:
+            self._interruptible = saved
+
 
 STOP = StopFlag()
 """The process's one stop flag; `formation`'s main installs it before anything else."""

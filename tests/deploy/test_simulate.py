@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import json
+import signal
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from formation.agents.geometry import sat
 from formation.agents.laws import sliding_surface
+from formation.analysis.log import read_run
 from formation.analysis.metrics import MODE_CODE
 from formation.deploy.simulate import SimResult, simulate
-from tests.conftest import Cli, scenario
+from tests.conftest import Cli, Fleet, scenario
 
 
 @pytest.fixture(scope="module")
@@ -162,3 +166,17 @@ def test_at_exactly_2_d_plus_d_the_switch_the_unsafe_time_and_the_events_agree(g
     summary = result.summary()
     analysed = [e for e in proximity_entries(result.trajectory, MetricParams.of(sc)) if e["kind"] == "unsafe"]
     assert switched == bool(world_events) == (summary["unsafe_time"] > 0) == bool(analysed) == unsafe
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_cuts_a_simulation_short_with_130_and_a_finished_log(fleet: Fleet, tmp_path: Path, sig: int) -> None:
+    log = tmp_path / "cut.mcap"
+    proc = fleet.cli("simulate", "swarm30", "--out", str(log))
+    deadline = time.monotonic() + 60
+    while not (log.exists() and log.stat().st_size > 0) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert read_run(log).complete

@@ -7,29 +7,45 @@ clock, a socket or a random generator.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
+from formation.agents.geometry import desired_slot, slot_velocity
 from formation.agents.laws import (
     FlGains,
     LeaderPoint,
     LLGains,
+    LLGeometry,
     OrientationGains,
     Vec2,
     VssGains,
     fl_ll,
     fl_orientation,
+    fl_point,
     fl_vr,
     ll_geometry,
     vss_ll,
     vss_orientation,
+    vss_point,
     vss_vr,
 )
-from formation.agents.supervisor import Decision, Peer, SupervisorParams, SupervisorState, decide
+from formation.agents.progress import Progress, ProgressParams, advance
+from formation.agents.safety import SafetyParams, guard
+from formation.agents.supervisor import (
+    Decision,
+    Peer,
+    SupervisorParams,
+    SupervisorState,
+    decide,
+    is_obstacle,
+    orientation_speed,
+    rank,
+    tracking_mode,
+)
+from formation.protocol.body import Limits
 from formation.protocol.messages import Broadcast, Command, Event, Observation
 from formation.protocol.unicycle import arc_step, wrap_angle
 
 CONTROLLERS = ("vss", "fl")
-OBSTACLE_PRIORITY = -1
 DEFAULT_MAX_AGE = 0.5
 """Seconds after which a neighbour's last broadcast is no longer used (it is predicted forward until then)."""
 
@@ -50,8 +66,11 @@ class AgentConfig:
     ll: LLGains = field(default_factory=LLGains)
     fl: FlGains = field(default_factory=FlGains)
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
-    v_max: float = math.inf
-    omega_max: float = math.inf
+    limits: Limits = field(default_factory=Limits)
+    safety: SafetyParams = field(default_factory=SafetyParams)
+    progress: ProgressParams = field(default_factory=ProgressParams)
+    tolerance: float = 0.5
+    """Metres from its slot within which a follower is where it should be."""
     max_age: float = DEFAULT_MAX_AGE
 
 
@@ -61,8 +80,15 @@ class AgentState:
     leaders: tuple[str, ...] = ()
     supervisor: SupervisorState = field(default_factory=SupervisorState)
     theta_integral: float = 0.0
+    command: tuple[float, float] = (0.0, 0.0)
+    """This robot's last command: where the rate limits of its motors start."""
     heard: tuple[Broadcast, ...] = ()
     """The newest broadcast heard from each neighbour, kept across ticks so a lost message is bridged."""
+    relayed: tuple[Broadcast, ...] = ()
+    """The newest state of each reference candidate that neighbours relayed (their `ref`), kept the same way."""
+    guarded: str = ""
+    """The neighbour for which the safety layer slowed this robot last tick ("" if it did not)."""
+    progress: Progress = field(default_factory=Progress)
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,19 +109,49 @@ def remember(heard: tuple[Broadcast, ...], obs: Observation, max_age: float) -> 
     return tuple(b for b in newest.values() if obs.t - b.t <= max_age)
 
 
+def remember_relayed(relayed: tuple[Broadcast, ...], obs: Observation, max_age: float) -> tuple[Broadcast, ...]:
+    """The newest relayed reference state per robot after this observation; a relayed state ages like a direct
+    broadcast (its age is now minus the reference's own time), so it counts against max_age the same way."""
+    newest = {b.id: b for b in relayed}
+    for b in obs.neighbours:
+        ref = b.ref
+        if ref is None or ref.id == obs.id:
+            continue
+        known = newest.get(ref.id)
+        if known is None or ref.t > known.t:
+            newest[ref.id] = ref
+    return tuple(b for b in newest.values() if obs.t - b.t <= max_age)
+
+
+def choose_reference(heard: tuple[Broadcast, ...], relayed: tuple[Broadcast, ...], priority: int) -> Broadcast | None:
+    """The newest known state of the reference of highest priority above `priority`, heard directly or relayed:
+    only a robot that says it leads is a reference (a follower in range is not, whatever its priority)."""
+    best: Broadcast | None = None
+    for b in (*heard, *relayed):
+        if not b.lead or b.priority >= priority:
+            continue
+        if best is None or b.priority < best.priority or (b.priority == best.priority and b.t > best.t):
+            best = b
+    return best
+
+
+def predict(b: Broadcast, t: float) -> Peer:
+    """A broadcast state moved forward to time t along its own arc."""
+    age = t - b.t
+    x, y, th = arc_step(b.x, b.y, b.theta, b.v, b.omega, age) if age > 0.0 else (b.x, b.y, b.theta)
+    # A failed robot is an obstacle every robot yields to, whatever its priority was.
+    return Peer(
+        b.id, x, y, th, b.v, b.omega, rank(b.priority, failed=b.mode == "failed", lead=b.lead, stuck=b.stuck), age
+    )
+
+
 def peers_now(heard: tuple[Broadcast, ...], t: float) -> list[Peer]:
     """Each remembered neighbour moved forward to time t along its own arc."""
-    peers = []
-    for b in heard:
-        age = t - b.t
-        x, y, th = arc_step(b.x, b.y, b.theta, b.v, b.omega, age) if age > 0.0 else (b.x, b.y, b.theta)
-        # A failed robot is an obstacle every robot yields to, whatever its priority was.
-        priority = OBSTACLE_PRIORITY if b.mode == "failed" else b.priority
-        peers.append(Peer(b.id, x, y, th, b.v, b.omega, priority))
-    return peers
+    return [predict(b, t) for b in heard]
 
 
-def tracking_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
+def vr_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
+    """VR tracking of the reference, in the configured law family."""
     r, l = cfg.offset
     ref_pose = (reference.x, reference.y, reference.theta)
     u_r = (reference.v, reference.omega)
@@ -104,28 +160,56 @@ def tracking_command(cfg: AgentConfig, pose: tuple[float, float, float], referen
     return vss_vr(pose, ref_pose, u_r, r, l, cfg.vss)
 
 
+def approach_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
+    """The castor tracks the point D ahead of the slot (the VRR), moving with it: the control point then
+    comes to the slot as the heading turns to the slot's own heading."""
+    r, l = cfg.offset
+    D = cfg.supervisor.body.D
+    ahead = desired_slot(reference.x, reference.y, reference.theta, r, l - D)
+    velocity = slot_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, r, l - D)
+    if cfg.controller == "fl":
+        return fl_point(pose, D, ahead, velocity, cfg.fl)
+    return vss_point(pose, D, ahead, velocity, cfg.vss)
+
+
+def tracking_command(
+    cfg: AgentConfig, mode: str, pose: tuple[float, float, float], reference: Peer, theta_integral: float
+) -> Vec2:
+    """The command of a tracking mode (no conflict): approach, orientation or VR tracking."""
+    if mode == "approach":
+        return approach_command(cfg, pose, reference)
+    if mode == "orientation":
+        # The paper does not say what v does while the heading is tracked. The robot keeps pace with the
+        # reference along its own heading, v = v_r cos(e_theta) (backwards when facing away): turning on the
+        # spot while the formation drives off would leave it behind, out of range of everyone.
+        v = orientation_speed(reference, pose[2])
+        if cfg.controller == "fl":
+            return v, fl_orientation(pose[2], reference.theta, reference.omega, cfg.fl)
+        return v, vss_orientation(pose[2], reference.theta, reference.omega, theta_integral, cfg.orientation)
+    return vr_command(cfg, pose, reference)
+
+
 def mode_command(
     cfg: AgentConfig,
     decision: Decision,
     pose: tuple[float, float, float],
-    reference: Peer,
-    vr_command: Vec2,
-    theta_integral: float,
+    tracking: Vec2,
 ) -> Vec2:
     """The command of the law that implements the decided mode, in the configured law family."""
-    if decision.mode == "vr":
-        return vr_command
-    if decision.mode == "orientation":
-        # Pure orientation tracking turns on the spot (v = 0): driving on while facing away would
-        # only grow the position error that VR tracking must then remove.
-        if cfg.controller == "fl":
-            return 0.0, fl_orientation(pose[2], reference.theta, reference.omega, cfg.fl)
-        return 0.0, vss_orientation(pose[2], reference.theta, reference.omega, theta_integral, cfg.orientation)
-    assert decision.leaders is not None and decision.desired is not None
+    if decision.leaders is None:
+        return tracking
+    assert decision.desired is not None
     geom = ll_geometry(pose, decision.leaders[0], decision.leaders[1], cfg.supervisor.body.D)
+    return ll_command(cfg, geom, decision.desired)
+
+
+def ll_command(cfg: AgentConfig, geom: LLGeometry, desired: Vec2) -> Vec2:
+    """l-l control in the configured law family; with bounded motors each distance's rate is bounded by half
+    the top speed (the other half is left for the leaders' own motion)."""
+    bound = 0.5 * cfg.limits.v_max
     if cfg.controller == "fl":
-        return fl_ll(geom, decision.desired, cfg.fl, cfg.ll)
-    return vss_ll(geom, decision.desired, cfg.ll)
+        return fl_ll(geom, desired, cfg.fl, cfg.ll, bound)
+    return vss_ll(geom, desired, cfg.ll, bound)
 
 
 def lead_command(
@@ -145,7 +229,7 @@ def lead_command(
     avoiding = sup_state.mode == "ll_safe"
     nearest = None
     for p in peers:
-        if p.priority != OBSTACLE_PRIORITY:
+        if not is_obstacle(p.rank):
             continue
         rho = math.hypot(x - p.x, y - p.y)
         closing = -v * (c * (p.x - x) + s * (p.y - y)) / rho if rho > 1e-9 else 0.0
@@ -163,59 +247,91 @@ def lead_command(
     ahead = LeaderPoint("ahead", x + reach * c, y + reach * s, v * c, v * s)
     geom = ll_geometry(pose, obstacle.as_leader(), ahead, body.D)
     desired = (body.clearance, reach - body.D)
-    command = fl_ll(geom, desired, cfg.fl, cfg.ll) if cfg.controller == "fl" else vss_ll(geom, desired, cfg.ll)
+    command = ll_command(cfg, geom, desired)
     since = sup_state.since if avoiding else t
     return SupervisorState("ll_safe", (obstacle.id,), "", since), "ll_safe", command, f"leading past {obstacle.id}"
 
 
-def _limit(value: float, bound: float) -> float:
-    return value if -bound <= value <= bound else math.copysign(bound, value)
+def _stuck_event(cfg: AgentConfig, t: float, progress: Progress, distance: float) -> Event:
+    if progress.stuck:
+        detail = (
+            f"{distance:.1f} m from its slot, no progress for {cfg.progress.stuck_time:g} s: taking precedence "
+            "over the followers in its way"
+        )
+        return Event("stuck", t, cfg.id, detail)
+    return Event("unstuck", t, cfg.id, f"{distance:.1f} m from its slot: progressing again")
 
 
 def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOutput:
     """One control tick of one robot, using only its observation."""
     pose = obs.pose
     heard = remember(state.heard, obs, cfg.max_age)
+    relayed = remember_relayed(state.relayed, obs, cfg.max_age)
     peers = peers_now(heard, obs.t)
     events: list[Event] = []
-    reference = None
-    for p in peers:
-        if OBSTACLE_PRIORITY < p.priority < cfg.priority and (reference is None or p.priority < reference.priority):
-            reference = p
+    known_reference = choose_reference(heard, relayed, cfg.priority)
+    reference = predict(known_reference, obs.t) if known_reference is not None else None
     sup_state = state.supervisor
     theta_integral = state.theta_integral
+    progress = state.progress
     leaders: tuple[str, ...] = ()
     reason = ""
     # A follower takes the lead only when a robot of higher priority is known to have failed and no live one
     # is heard; every robot that hears the same makes the same choice, without a coordinator. A reference
     # that is merely silent or late is waited for (hold), not replaced.
     succeeds = reference is None and any(b.mode == "failed" and b.priority < cfg.priority for b in heard)
-    if reference is None and (cfg.role == "leader" or succeeds):
+    leading = reference is None and (cfg.role == "leader" or succeeds)
+    if leading:
         sup_state, mode, (v, omega), reason = lead_command(cfg, sup_state, pose, peers, obs.t)
         if not reason and cfg.role != "leader":
             reason = "the robots of higher priority have failed: taking the lead"
     elif reference is None:
         mode, (v, omega), reason = "hold", (0.0, 0.0), "reference not heard"
     else:
-        vr_cmd = tracking_command(cfg, pose, reference)
-        others = [p for p in peers if p.id != reference.id]
         e_theta = wrap_angle(pose[2] - reference.theta)
+        r, l = cfg.offset
+        slot = desired_slot(reference.x, reference.y, reference.theta, r, l)
+        distance = math.hypot(slot[0] - pose[0], slot[1] - pose[1])
+        progress = advance(cfg.progress, state.progress, obs.t, distance, cfg.tolerance)
+        if progress.stuck != state.progress.stuck:
+            events.append(_stuck_event(cfg, obs.t, progress, distance))
+        track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance)
+        integral = state.theta_integral if state.mode == "orientation" else 0.0
+        tracking = tracking_command(cfg, track, pose, reference, integral)
+        others = [p for p in peers if p.id != reference.id]
+        own = rank(cfg.priority, stuck=progress.stuck)
         sup_state, decision = decide(
-            cfg.supervisor, sup_state, pose, cfg.priority, cfg.offset, reference, others, e_theta, vr_cmd, obs.t
+            cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, tracking, obs.t
         )
         mode, leaders, reason = decision.mode, decision.leader_ids, decision.reason
-        theta_integral = theta_integral if state.mode == "orientation" and mode == "orientation" else 0.0
-        v, omega = mode_command(cfg, decision, pose, reference, vr_cmd, theta_integral)
-        if mode == "orientation":
-            theta_integral += e_theta * cfg.dt
+        v, omega = mode_command(cfg, decision, pose, tracking)
+        theta_integral = integral + e_theta * cfg.dt if mode == "orientation" else 0.0
     if not (math.isfinite(v) and math.isfinite(omega)):
         # Never pass a non-finite command to the wheels; stop and say so.
         events.append(Event("nonfinite_command", obs.t, cfg.id, f"mode {mode}: ({v}, {omega}) replaced by (0, 0)"))
         v, omega = 0.0, 0.0
-    v, omega = _limit(v, cfg.v_max), _limit(omega, cfg.omega_max)
+    limits = cfg.limits
+    if limits.bounded:
+        v, omega = limits.scale(v, omega)
+    guarded = guard(cfg.safety, cfg.supervisor.body, limits, cfg.dt, pose, v, omega, peers)
+    if guarded.binding:
+        v, omega = guarded.v, guarded.omega
+        if state.guarded != guarded.binding:
+            events.append(Event("safety", obs.t, cfg.id, f"{mode}: slowed to {v:.3f} m/s for {guarded.binding}"))
+    if limits.bounded:
+        v, omega = limits.enforce(v, omega, state.command, cfg.dt)
     if mode != state.mode:
         events.append(Event("mode", obs.t, cfg.id, f"{state.mode} -> {mode}: {reason}"))
-    new_state = AgentState(mode, leaders, sup_state, theta_integral, heard)
+    new_state = AgentState(
+        mode, leaders, sup_state, theta_integral, (v, omega), heard, relayed, guarded.binding, progress
+    )
     command = Command(cfg.id, obs.tick, v, omega, mode)
-    broadcast = Broadcast(cfg.id, obs.tick, obs.t, pose[0], pose[1], pose[2], v, omega, cfg.priority, mode, leaders)
+    # Relay what this robot knows of its reference (without that state's own relay: one level deep).
+    relay = known_reference
+    if relay is not None and relay.ref is not None:
+        relay = replace(relay, ref=None)
+    broadcast = Broadcast(
+        cfg.id, obs.tick, obs.t, pose[0], pose[1], pose[2], v, omega, cfg.priority, mode, leaders, relay, leading,
+        progress.stuck,
+    )  # fmt: skip
     return AgentOutput(new_state, command, broadcast, tuple(events))

@@ -102,6 +102,32 @@ def vss_vr(pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: Vss
     return (m22 * rhs1 - m12 * rhs2) / det, (-m21 * rhs1 + m11 * rhs2) / det
 
 
+def vss_point(pose_i: Pose, D: float, target: Vec2, target_velocity: Vec2, gains: VssGains) -> Vec2:
+    """The VSS VR law with the VR at the castor (r = 0, l = D), tracking a point instead of a robot.
+
+    S is the castor's position error, dS/dt = B u - (target velocity) with B = [[c, -D s], [s, D c]],
+    det B = D: defined for every heading. With r = 0 the sliding function does not weight the heading, so
+    the heading settles at v/D instead of v_r/(|r| + l): this is how a robot far from its slot approaches it.
+    """
+    x, y, th = pose_i
+    c, s = math.cos(th), math.sin(th)
+    s1 = x + D * c - target[0]
+    s2 = y + D * s - target[1]
+    rhs1 = target_velocity[0] - gains.K[0] * s1 - gains.Q[0] * sat(s1 / gains.epsilon)
+    rhs2 = target_velocity[1] - gains.K[1] * s2 - gains.Q[1] * sat(s2 / gains.epsilon)
+    # B^-1 = (1/D) [[D c, D s], [-s, c]]
+    return c * rhs1 + s * rhs2, (-s * rhs1 + c * rhs2) / D
+
+
+def fl_point(pose_i: Pose, D: float, target: Vec2, target_velocity: Vec2, gains: FlGains) -> Vec2:
+    """The FL counterpart of `vss_point`: d(castor - target)/dt = -k (castor - target)."""
+    x, y, th = pose_i
+    c, s = math.cos(th), math.sin(th)
+    w1 = target_velocity[0] - gains.k[0] * (x + D * c - target[0])
+    w2 = target_velocity[1] - gains.k[1] * (y + D * s - target[1])
+    return c * w1 + s * w2, (-s * w1 + c * w2) / D
+
+
 def fl_vr(pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: FlGains) -> Vec2:
     """VR tracking by input-output feedback linearization ([12]): d(p_v - p_r)/dt = -k (p_v - p_r).
 
@@ -220,17 +246,26 @@ def _solve_ll(geom: LLGeometry, rate1: float, rate2: float, gains: LLGains) -> V
     return geom.b11 * z1 + geom.b21 * z2, geom.b12 * z1 + geom.b22 * z2
 
 
-def vss_ll(geom: LLGeometry, desired: Vec2, gains: LLGains) -> Vec2:
-    """Sliding-mode l-l control (33): with S = xi - xi^d, dS/dt = -H sat(S / epsilon) - Lambda S."""
+def _bounded(rate: float, bound: float) -> float:
+    return rate if -bound <= rate <= bound else math.copysign(bound, rate)
+
+
+def vss_ll(geom: LLGeometry, desired: Vec2, gains: LLGains, rate_bound: float = math.inf) -> Vec2:
+    """Sliding-mode l-l control (33): with S = xi - xi^d, dS/dt = -H sat(S / epsilon) - Lambda S.
+
+    With bounded motors each distance's reaching rate is also bounded (`rate_bound`, m/s), channel by channel:
+    scaling the whole command down instead would let a large error on one distance (far from the VRR) drown
+    the small one that keeps the robot clear of its first leader.
+    """
     s1 = geom.l13 - desired[0]
     s2 = geom.l23 - desired[1]
-    rate1 = -gains.H[0] * sat(s1 / gains.epsilon) - gains.Lambda[0] * s1
-    rate2 = -gains.H[1] * sat(s2 / gains.epsilon) - gains.Lambda[1] * s2
+    rate1 = _bounded(-gains.H[0] * sat(s1 / gains.epsilon) - gains.Lambda[0] * s1, rate_bound)
+    rate2 = _bounded(-gains.H[1] * sat(s2 / gains.epsilon) - gains.Lambda[1] * s2, rate_bound)
     return _solve_ll(geom, rate1, rate2, gains)
 
 
-def fl_ll(geom: LLGeometry, desired: Vec2, fl: FlGains, guard: LLGains) -> Vec2:
-    """The l-l feedback-linearization baseline of [6]: dxi/dt = -k_ll (xi - xi^d), same guard."""
-    rate1 = -fl.k_ll[0] * (geom.l13 - desired[0])
-    rate2 = -fl.k_ll[1] * (geom.l23 - desired[1])
+def fl_ll(geom: LLGeometry, desired: Vec2, fl: FlGains, guard: LLGains, rate_bound: float = math.inf) -> Vec2:
+    """The l-l feedback-linearization baseline of [6]: dxi/dt = -k_ll (xi - xi^d), same guard and bound."""
+    rate1 = _bounded(-fl.k_ll[0] * (geom.l13 - desired[0]), rate_bound)
+    rate2 = _bounded(-fl.k_ll[1] * (geom.l23 - desired[1]), rate_bound)
     return _solve_ll(geom, rate1, rate2, guard)

@@ -27,6 +27,27 @@ class SupervisorParams:
     release_margin: float = 0.5
     lookahead: float = 1.0
     min_dwell: float = 1.0
+    approach: float = math.inf
+    """Beyond this distance from its slot a robot approaches it by tracking the slot with its castor (mode
+    `approach`), and VR tracking takes over within half of it. inf: never (the paper)."""
+
+
+APPROACH_ALIGNED = math.radians(20.0)
+"""Heading error below which an approaching robot near its slot hands over to VR tracking."""
+BAND = 1_000_000
+"""Ranks come in bands, each above the next whatever the priorities within: failed robots (obstacles every
+robot yields to), the reference, stuck robots (which take precedence over the followers that block them:
+docs/reactive.md), then the other followers. Within a band the scenario's priority decides."""
+
+
+def rank(priority: int, *, failed: bool = False, lead: bool = False, stuck: bool = False) -> float:
+    """The order in which robots yield: a robot yields to every neighbour of lower rank."""
+    band = 0 if failed else 1 if lead else 2 if stuck else 3
+    return band * BAND + priority
+
+
+def is_obstacle(peer_rank: float) -> bool:
+    return peer_rank < BAND
 
 
 class Peer(NamedTuple):
@@ -38,7 +59,10 @@ class Peer(NamedTuple):
     theta: float
     v: float
     omega: float
-    priority: int
+    rank: float
+    """The neighbour's place in the yielding order (`rank`): lower ranks do not yield to higher ones."""
+    age: float = 0.0
+    """Seconds since the broadcast this belief comes from (it has been predicted forward over them)."""
 
     @property
     def vx(self) -> float:
@@ -75,18 +99,37 @@ class Decision:
 _VR_DECISION = Decision("vr", "no conflict")
 
 
-def _tracking(
-    params: SupervisorParams, state: SupervisorState, e_theta: float, t: float
-) -> tuple[SupervisorState, Decision]:
-    """No conflict: orientation tracking while |e_theta| is large (with hysteresis), else VR tracking."""
+def tracking_mode(params: SupervisorParams, previous: str, e_theta: float, slot_distance: float) -> str:
+    """The mode with no conflict: `approach` far from the slot (with hysteresis), else orientation tracking while
+    |e_theta| is large (with hysteresis), else VR tracking."""
+    far = params.approach
     abs_e = abs(e_theta)
-    if abs_e >= params.orientation_enter or (state.mode == "orientation" and abs_e > params.orientation_exit):
-        mode, decision = "orientation", Decision("orientation", f"heading error {math.degrees(e_theta):.0f} deg")
+    # The approach ends near the slot with the heading aligned: VR tracking then starts where it converges fast.
+    if slot_distance > far or (previous == "approach" and (slot_distance > 0.5 * far or abs_e > APPROACH_ALIGNED)):
+        return "approach"
+    if abs_e >= params.orientation_enter or (previous == "orientation" and abs_e > params.orientation_exit):
+        return "orientation"
+    return "vr"
+
+
+def _tracking(
+    params: SupervisorParams, state: SupervisorState, mode: str, e_theta: float, slot_distance: float, t: float
+) -> tuple[SupervisorState, Decision]:
+    """No conflict: the tracking mode decided for this tick."""
+    if mode == "approach":
+        decision = Decision("approach", f"{slot_distance:.1f} m from the slot")
+    elif mode == "orientation":
+        decision = Decision("orientation", f"heading error {math.degrees(e_theta):.0f} deg")
     else:
-        mode, decision = "vr", _VR_DECISION
+        decision = _VR_DECISION
     if state.mode == mode and not state.conflicts and not state.rear_id:
         return state, decision
     return SupervisorState(mode, since=t), decision
+
+
+def orientation_speed(reference: Peer, theta: float) -> float:
+    """v during orientation tracking: the reference's velocity along this robot's heading."""
+    return reference.v * math.cos(theta - reference.theta)
 
 
 def _side(ax: float, ay: float, bx: float, by: float, px: float, py: float) -> float:
@@ -109,7 +152,7 @@ def decide(
     params: SupervisorParams,
     state: SupervisorState,
     pose: Pose,
-    priority: int,
+    own_rank: float,
     offset: Vec2,
     reference: Peer,
     peers: Sequence[Peer],
@@ -119,8 +162,9 @@ def decide(
 ) -> tuple[SupervisorState, Decision]:
     """One supervisor step for a follower at time t. `peers` excludes the reference.
 
-    `tracking_command` is what the VR law would command now; it is used to decide whether a conflict
-    is over (the robot may go back to VR tracking only if that does not close in again).
+    `tracking_command` is what the law of the tracking mode (`tracking_mode`, from this state) would command
+    now; it predicts the robot's motion and decides whether a conflict is over (the robot may go back to
+    tracking only if that does not close in again).
     """
     r, l = offset
     body = params.body
@@ -130,10 +174,10 @@ def decide(
 
     # An avoidance mode is kept for at least min_dwell: a heading-dependent VR prediction must not chatter.
     dwelling = state.mode.startswith("ll_") and t - state.since < params.min_dwell
-    # Conflicts: higher-priority robots within the unsafe distance; lower-priority ones yield to us.
+    # Conflicts: higher-ranked robots within the unsafe distance; lower-ranked ones yield to us.
     conflicts: list[tuple[float, Peer]] = []
     for peer in (reference, *peers):
-        if peer.priority >= priority:
+        if peer.rank >= own_rank:
             continue
         rho = math.hypot(x - peer.x, y - peer.y)
         if body.unsafe(rho):
@@ -145,10 +189,9 @@ def decide(
             continue
         if not held and params.lookahead == 0.0:
             continue
+        # Predict with the motion the robot will really make: its tracking mode's command.
         closing = _closing_rate(pose, tracking_command, peer)
-        # Predict with the motion the robot will really make: VR tracking, or standing still while it turns.
-        closing_now = _closing_rate(pose, (0.0, 0.0), peer) if state.mode == "orientation" else closing
-        worst = min(0.0, closing_now)
+        worst = min(0.0, closing)
         # Release needs VR tracking to stay clear by release_margin over the lookahead: hysteresis.
         keep = held and closing < 0.0 and rho + closing * params.lookahead <= unsafe + params.release_margin
         if body.unsafe(rho + worst * params.lookahead) or keep:
@@ -159,10 +202,12 @@ def decide(
     actual = [item for item in conflicts if body.unsafe(item[0])]
     conflict_ids = tuple(peer.id for _, peer in conflicts)
 
-    if not conflicts and state.mode != "ll_rear":
-        return _tracking(params, state, e_theta, t)
-
     slot_x, slot_y = desired_slot(reference.x, reference.y, reference.theta, r, l)
+    slot_distance = math.hypot(slot_x - x, slot_y - y)
+    mode = tracking_mode(params, state.mode, e_theta, slot_distance)
+    if not conflicts and state.mode != "ll_rear":
+        return _tracking(params, state, mode, e_theta, slot_distance, t)
+
     slot_vx, slot_vy = slot_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, r, l)
     vrr = LeaderPoint("VRR", slot_x, slot_y, slot_vx, slot_vy)
 
@@ -225,7 +270,7 @@ def decide(
                 (body.clearance, abs(rho_vrr - core) + body.delta),
             )
     else:
-        return _tracking(params, state, e_theta, t)
+        return _tracking(params, state, mode, e_theta, slot_distance, t)
     rear_id = decision.leaders[0].name if decision.mode == "ll_rear" and decision.leaders else ""
     since = state.since if decision.mode == state.mode else t
     return SupervisorState(decision.mode, conflict_ids, rear_id, since), decision

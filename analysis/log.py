@@ -67,7 +67,9 @@ def check_log(path: Path) -> None:
         raise NotALogError(f"{path}: is a directory, not an MCAP file") from None
     except OSError as exc:
         raise LogError(f"{path}: cannot read: {exc.strerror}") from None
-    if not MAGIC.startswith(head):  # a prefix is a log being written, not yet flushed past its header
+    if not head:
+        raise NotALogError(f"{path}: empty file, not an MCAP log (or one whose writer has not flushed yet)")
+    if head != MAGIC:
         raise NotALogError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
 
@@ -90,11 +92,11 @@ class LogWriter:
     messages: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
         except OSError as exc:
-            raise LogError(f"{self.path}: cannot write: {exc.strerror}") from None
+            raise LogError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
         self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         self._last_flush = time.monotonic()
@@ -106,6 +108,12 @@ class LogWriter:
         self.finish()
 
     def write(self, key: str, data: bytes, log_time: int, publish_time: int) -> None:
+        try:
+            self._write(key, data, log_time, publish_time)
+        except OSError as exc:  # a full disk, a removed mount: the run cannot be recorded any more
+            raise LogError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
+
+    def _write(self, key: str, data: bytes, log_time: int, publish_time: int) -> None:
         channel = self._channels.get(key)
         if channel is None:
             channel = self._writer.register_channel(
@@ -153,7 +161,10 @@ class LogWriter:
     def maybe_flush(self) -> None:
         now = time.monotonic()
         if now - self._last_flush >= self.flush_interval:
-            self._writer.flush()
+            try:
+                self._writer.flush()
+            except OSError as exc:
+                raise LogError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
             self._last_flush = now
 
     def finish(self) -> None:
@@ -164,6 +175,8 @@ class LogWriter:
         with STOP.shielded():
             try:
                 self._writer.finish()
+            except OSError as exc:
+                raise LogError(f"{self.path}: cannot finish: {exc.strerror or exc}") from None
             finally:
                 self._stream.close()
 
@@ -222,7 +235,7 @@ def has_summary(path: Path) -> bool:
     try:
         with open(path, "rb") as stream:
             return make_reader(stream).get_summary() is not None
-    except _TRUNCATED:
+    except (*_TRUNCATED, OSError):  # a file shorter than a footer cannot seek to where it would be
         return False
 
 

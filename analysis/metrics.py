@@ -7,14 +7,15 @@ robot reported for that tick, and which robot was the reference.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from formation.agents.geometry import slot_point
+from formation.agents.progress import Progress, ProgressParams, advance
 from formation.protocol.body import Body
 from formation.protocol.messages import MODES, Truth
 from formation.protocol.unicycle import wrap_angle
@@ -39,6 +40,10 @@ class Trajectory:
     reference: IntArray
     offsets: dict[str, tuple[float, float]]
     failed: frozenset[str] = frozenset()
+    commands: FloatArray | None = None
+    """commands[t, robot] = (v, omega) the motors applied during the tick."""
+    saturated: npt.NDArray[np.bool_] | None = None
+    """saturated[t, robot]: the motors could not follow the robot's command."""
 
     @property
     def times(self) -> FloatArray:
@@ -50,6 +55,8 @@ class Trajectory:
         return Trajectory(
             self.ids, self.dt, self.ticks[rows], self.poses[rows], self.modes[rows], self.reference[rows],
             self.offsets, self.failed,
+            None if self.commands is None else self.commands[rows],
+            None if self.saturated is None else self.saturated[rows],
         )  # fmt: skip
 
     @classmethod
@@ -68,29 +75,41 @@ class Trajectory:
         poses = np.array([g.poses for g in truths], dtype=np.float64).reshape(len(truths), n, 3)
         modes = np.array([[MODE_CODE[m] for m in g.modes] for g in truths], dtype=np.int64).reshape(len(truths), n)
         last = truths[-1]
-        rank = np.array([priorities[rid] for rid in ids])
-        live = np.array([g.live for g in truths], dtype=bool).reshape(len(truths), n)
-        ranked = np.where(live, rank[None, :], np.iinfo(np.int64).max)
+        order = [priorities[rid] for rid in ids]
+        none = (False,) * n
         return cls(
             ids=ids,
             dt=dt,
             ticks=np.array([g.tick for g in truths], dtype=np.int64),
             poses=poses,
             modes=modes,
-            reference=np.argmin(ranked, axis=1).astype(np.int64),
+            reference=np.array([reference_of(g.live, order) for g in truths], dtype=np.int64),
             offsets=offsets,
             failed=frozenset(rid for rid, live in zip(ids, last.live, strict=True) if not live),
+            commands=np.array([g.commands for g in truths], dtype=np.float64).reshape(len(truths), n, 2),
+            saturated=np.array([g.saturated or none for g in truths], dtype=bool).reshape(len(truths), n),
         )
+
+
+def reference_of(live: Sequence[bool], priorities: Sequence[int]) -> int:
+    """Which robot is the reference at a tick: the live one of highest priority (lowest number), the one every
+    follower turns to once the previous reference has failed (the first robot when none is live)."""
+    best = 0
+    for i, (alive, p) in enumerate(zip(live, priorities, strict=True)):
+        if alive and (not live[best] or p < priorities[best]):
+            best = i
+    return best
 
 
 @dataclass(frozen=True, slots=True)
 class MetricParams:
     body: Body
     tolerance: float
+    progress: ProgressParams = field(default_factory=ProgressParams)
 
     @classmethod
     def of(cls, scenario: Scenario) -> MetricParams:
-        return cls(scenario.body, scenario.run.tolerance)
+        return cls(scenario.body, scenario.run.tolerance, scenario.progress)
 
 
 def slot_errors(traj: Trajectory, rid: str) -> tuple[FloatArray, FloatArray]:
@@ -118,12 +137,28 @@ def pair_distances(poses: FloatArray) -> tuple[FloatArray, list[tuple[int, int]]
     return dist, pairs
 
 
-def entries(dist: FloatArray, inside: Callable[[FloatArray], npt.NDArray[np.bool_]]) -> IntArray:
+def entries(
+    dist: FloatArray, inside: Callable[[FloatArray], npt.NDArray[np.bool_]], before: npt.NDArray[np.bool_] | None = None
+) -> IntArray:
     """(tick, pair) of each time a pair entered a region (`body.unsafe`, `body.contact`); a pair already
-    inside at the first tick counts."""
+    inside at the first tick counts, unless `before` (the row before this block) says it already was."""
     now = inside(dist)
-    found: IntArray = np.argwhere(np.vstack([now[:1], now[1:] & ~now[:-1]]))
+    first = now[:1] if before is None else now[:1] & ~before[None, :]
+    found: IntArray = np.argwhere(np.vstack([first, now[1:] & ~now[:-1]]))
     return found
+
+
+BLOCK_FLOATS = 4_000_000
+"""Pair distances are worked out this many at a time (32 MB), so that 100 robots over a long run fit."""
+
+
+def pair_blocks(poses: FloatArray) -> Iterator[tuple[int, FloatArray, list[tuple[int, int]]]]:
+    """(first tick, distances[tick, pair], pairs) over the run, in blocks of ticks that bound the memory."""
+    n = poses.shape[1]
+    rows = max(1, BLOCK_FLOATS // max(1, n * (n - 1) // 2))
+    for start in range(0, poses.shape[0], rows):
+        dist, pairs = pair_distances(poses[start : start + rows])
+        yield start, dist, pairs
 
 
 AXES = ("dx", "dy", "dtheta")
@@ -138,11 +173,17 @@ def window_rows(traj: Trajectory, window: tuple[float, float] | None) -> npt.NDA
     return rows
 
 
+def following_rows(traj: Trajectory, rid: str, window: tuple[float, float] | None) -> npt.NDArray[np.bool_]:
+    """The window's ticks at which follower rid was following (not itself the reference)."""
+    rows: npt.NDArray[np.bool_] = window_rows(traj, window) & (traj.reference != traj.ids.index(rid))
+    return rows
+
+
 def steady_stats(traj: Trajectory, rid: str, window: tuple[float, float] | None) -> dict[str, dict[str, float]]:
     """Section 5.2's quantities for follower rid: per axis (dx, dy, dtheta) the mean and the peak-to-peak
     amplitude over the window, skipping the ticks where rid was itself the reference."""
     delta, _ = slot_errors(traj, rid)
-    rows = window_rows(traj, window) & (traj.reference != traj.ids.index(rid))
+    rows = following_rows(traj, rid, window)
     out = {}
     for a, axis in enumerate(AXES):
         values = delta[rows, a]
@@ -158,21 +199,26 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
     """The metric fields of the summary document (docs/scenarios.md, "The summary document")."""
     times = traj.times
     body = params.body
-    dist, pairs = pair_distances(traj.poses)
-    out: dict[str, Any] = {}
-    if pairs:
+    out: dict[str, Any] = {
+        "min_separation": math.inf, "min_separation_pair": [], "min_separation_time": 0.0, "contacts": 0,
+        "unsafe_time": 0.0,
+    }  # fmt: skip
+    previous = None
+    unsafe_ticks = 0
+    for start, dist, pairs in pair_blocks(traj.poses):
+        if not pairs:
+            break
         flat = int(np.argmin(dist))
         tick, pair = divmod(flat, len(pairs))
-        i, j = pairs[pair]
-        out["min_separation"] = float(dist[tick, pair])
-        out["min_separation_pair"] = sorted([traj.ids[i], traj.ids[j]])
-        out["min_separation_time"] = float(times[tick])
-        out["contacts"] = len(entries(dist, body.contact))
-        out["unsafe_time"] = float(body.unsafe(dist).any(axis=1).sum() * traj.dt)
-    else:
-        out.update(
-            min_separation=math.inf, min_separation_pair=[], min_separation_time=0.0, contacts=0, unsafe_time=0.0
-        )
+        if dist[tick, pair] < out["min_separation"]:
+            i, j = pairs[pair]
+            out["min_separation"] = float(dist[tick, pair])
+            out["min_separation_pair"] = sorted([traj.ids[i], traj.ids[j]])
+            out["min_separation_time"] = float(times[start + tick])
+        out["contacts"] += len(entries(dist, body.contact, previous))
+        previous = body.contact(dist[-1])
+        unsafe_ticks += int(body.unsafe(dist).any(axis=1).sum())
+    out["unsafe_time"] = float(unsafe_ticks * traj.dt)
     robots: dict[str, Any] = {}
     steady: dict[str, Any] = {}
     converged = True
@@ -191,7 +237,10 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
             "mode_switches": int(np.count_nonzero(codes[1:] != codes[:-1])),
             "modes_used": [MODES[c] for c in used],
             "status": "failed" if rid in traj.failed else "ok",
+            "saturated_ticks": int(traj.saturated[:, k].sum()) if traj.saturated is not None else 0,
         }
+        if rid in traj.offsets:
+            steady[rid] = steady_stats(traj, rid, window)
         if rid in traj.offsets and k == final_reference:
             entry["status"] = "reference"
         elif rid in traj.offsets:
@@ -203,12 +252,23 @@ def summarize(traj: Trajectory, params: MetricParams, window: tuple[float, float
                 entry["settling_time"] = float(times[bad[-1] + 1]) if bad.size else float(times[0])
             elif rid not in traj.failed:
                 converged = False
-            steady[rid] = steady_stats(traj, rid, window)
+                if stuck_at_end(params, times, error, traj.reference != k):
+                    entry["status"] = "stuck"
         robots[rid] = entry
     out["converged"] = converged
+    out["saturated_ticks"] = sum(r["saturated_ticks"] for r in robots.values())
     out["robots"] = robots
     out["steady"] = steady
     return out
+
+
+def stuck_at_end(params: MetricParams, times: FloatArray, error: FloatArray, following: npt.NDArray[np.bool_]) -> bool:
+    """Whether the robots' own stuck rule, applied to the true slot error, says stuck at the last tick."""
+    state = Progress()
+    for t, e, f in zip(times.tolist(), error.tolist(), following.tolist(), strict=True):
+        if f:
+            state = advance(params.progress, state, t, e, params.tolerance)
+    return state.stuck
 
 
 def controller_label(scenario: Scenario) -> str:

@@ -22,7 +22,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.patches import Circle, Patch
 
 from formation.analysis.foxglove import MODE_COLOURS
-from formation.analysis.metrics import Trajectory, pair_distances, slot_errors
+from formation.analysis.metrics import Trajectory, pair_blocks, slot_errors
 from formation.analysis.progress import Progress
 from formation.protocol.body import Body
 from formation.protocol.messages import MODES
@@ -84,11 +84,34 @@ def errors(runs: list[tuple[str, Trajectory]], window: tuple[float, float] | Non
     return _save(fig, out / "errors.png")
 
 
+CLOSEST_PAIRS = 8
+"""With more pairs than this, distances.png shows the closest distance of each tick and these closest pairs."""
+
+
 def distances(traj: Trajectory, body: Body, out: Path) -> Path:
-    dist, pairs = pair_distances(traj.poses)
     fig, ax = plt.subplots(figsize=(10, 4))
-    for p, (i, j) in enumerate(pairs):
-        ax.plot(traj.times, dist[:, p], lw=1.0, label=f"{traj.ids[i]}-{traj.ids[j]}")
+    closest = np.full(len(traj.ticks), np.inf)
+    per_pair: dict[tuple[int, int], float] = {}
+    for start, dist, pairs in pair_blocks(traj.poses):
+        if pairs:
+            closest[start : start + len(dist)] = dist.min(axis=1)
+            for p, pair in enumerate(pairs):
+                per_pair[pair] = min(per_pair.get(pair, np.inf), float(dist[:, p].min()))
+    shown = sorted(per_pair, key=per_pair.__getitem__)[:CLOSEST_PAIRS] if len(per_pair) > CLOSEST_PAIRS else per_pair
+    idx = {pair: n for n, pair in enumerate(per_pair)}
+    if len(per_pair) > CLOSEST_PAIRS:
+        ax.plot(traj.times, closest, lw=1.2, color="black", label="closest pair at each tick")
+    for start, dist, _ in pair_blocks(traj.poses):
+        for pair in shown:
+            i, j = pair
+            label = f"{traj.ids[i]}-{traj.ids[j]}" if start == 0 else None
+            ax.plot(
+                traj.times[start : start + len(dist)],
+                dist[:, idx[pair]],
+                lw=1.0,
+                color=f"C{list(shown).index(pair) % 10}",
+                label=label,
+            )
     contact, unsafe = body.contact_distance, body.unsafe_distance
     ax.axhline(contact, color="red", lw=1.0, ls="--", label=f"2D = {contact:g} m (contact below)")
     ax.axhline(unsafe, color="orange", lw=1.0, ls="--", label=f"2(D + d) = {unsafe:g} m (unsafe at and below)")

@@ -19,10 +19,10 @@ from formation.analysis.metrics import (
     MetricParams,
     Trajectory,
     entries,
-    pair_distances,
+    following_rows,
+    pair_blocks,
     steady_stats,
     summary_document,
-    window_rows,
 )
 from formation.protocol.errors import InputError, ScenarioError
 from formation.protocol.stats import percentiles
@@ -75,21 +75,24 @@ def proximity_entries(traj: Trajectory, params: MetricParams) -> list[dict[str, 
     """Each time a pair came within 2(D + d) (unsafe) or 2D (contact), with both robots' modes then."""
     from formation.protocol.messages import MODES
 
-    dist, pairs = pair_distances(traj.poses)
     events = []
-    for level, inside in (("contact", params.body.contact), ("unsafe", params.body.unsafe)):
-        for tick, p in entries(dist, inside):
-            i, j = pairs[p]
-            a, b = traj.ids[i], traj.ids[j]
-            events.append(
-                {
-                    "time": float(traj.times[tick]),
-                    "kind": level,
-                    "pair": [a, b],
-                    "distance": float(dist[tick, p]),
-                    "modes": {a: MODES[int(traj.modes[tick, i])], b: MODES[int(traj.modes[tick, j])]},
-                }
-            )
+    previous: dict[str, Any] = {"contact": None, "unsafe": None}
+    for start, dist, pairs in pair_blocks(traj.poses):
+        for level, inside in (("contact", params.body.contact), ("unsafe", params.body.unsafe)):
+            for tick, p in entries(dist, inside, previous[level]):
+                i, j = pairs[p]
+                a, b = traj.ids[i], traj.ids[j]
+                row = start + tick
+                events.append(
+                    {
+                        "time": float(traj.times[row]),
+                        "kind": level,
+                        "pair": [a, b],
+                        "distance": float(dist[tick, p]),
+                        "modes": {a: MODES[int(traj.modes[row, i])], b: MODES[int(traj.modes[row, j])]},
+                    }
+                )
+            previous[level] = inside(dist[-1])
     return sorted(events, key=lambda e: (e["time"], e["kind"]))
 
 
@@ -143,7 +146,7 @@ def steady_state(traj: Trajectory, window: tuple[float, float] | None) -> dict[s
     out: dict[str, dict[str, dict[str, float]]] = {}
     rows = np.arange(len(traj.ticks))
     for rid, (r, l) in traj.offsets.items():
-        sel = window_rows(traj, window) & (traj.reference != traj.ids.index(rid))
+        sel = following_rows(traj, rid, window)
         ref_theta = traj.poses[rows, traj.reference, 2][sel]
         # The slot relative to the reference: dx = x_r - x_slot, dy = y_r - y_slot.
         sx, sy = slot_point(0.0, 0.0, np.cos(ref_theta), np.sin(ref_theta), r, l)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from formation.protocol.stats import percentiles
+
 
 def bare_timer(duration: float, dt: float) -> np.ndarray:
     """Lateness (s) of each deadline of a loop that sleeps to t0 + k dt, as the world's clock thread does."""
@@ -67,6 +69,7 @@ def main() -> int:
         slow, spacing = where_ticks_go(Path(tmp) / "rt.mcap", doc["dt"])
     robot_ticks = doc["ticks"] * len(doc["robots"])
     late = bare_timer(args.duration, doc["dt"])
+    lateness = percentiles(late)
     print(f"formation run --clock realtime, column, {args.duration:g} s simulated:")
     print(f"  wall time {doc['wall_time']:.3f} s ({100 * (doc['wall_time'] / args.duration - 1):+.2f} %)")
     p50, p99 = doc["latency"]["p50"] * 1e3, doc["latency"]["p99"] * 1e3
@@ -82,7 +85,7 @@ def main() -> int:
     )
     print("bare 10 ms sleep loop, same machine, same length, alone:")
     print(
-        f"  lateness p50 {np.percentile(late, 50) * 1e3:.2f} ms, p99 {np.percentile(late, 99) * 1e3:.2f} ms, "
+        f"  lateness p50 {lateness['p50'] * 1e3:.2f} ms, p99 {lateness['p99'] * 1e3:.2f} ms, "
         f"max {late.max() * 1e3:.1f} ms; deadlines overshot by more than dt: {100 * np.mean(late > doc['dt']):.1f} %"
     )
     return 0

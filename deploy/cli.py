@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from formation.protocol.errors import FormationError, ScenarioError
+from formation.protocol.errors import FormationError, Interrupted, ScenarioError
 from formation.protocol.stop import STOP, follow_parent
 
 
@@ -43,13 +43,13 @@ def format_summary(doc: dict[str, Any]) -> str:
         f"t = {doc['min_separation_time']:.2f} s)  contacts {doc['contacts']}  unsafe {doc['unsafe_time']:.2f} s  "
         f"converged {'yes' if doc['converged'] else 'NO'}",
         "",
-        f"{'robot':<8}{'status':<8}{'final err':>11}{'settled':>10}{'switches':>10}  modes used",
+        f"{'robot':<8}{'status':<10}{'final err':>11}{'settled':>10}{'switches':>10}{'saturated':>11}  modes used",
     ]
     for rid, r in doc["robots"].items():
         settled = "-" if r["settling_time"] is None else f"{r['settling_time']:.2f}"
         lines.append(
-            f"{rid:<8}{r['status']:<8}{r['final_error']:>11.4f}{settled:>10}{r['mode_switches']:>10}  "
-            + ", ".join(r["modes_used"])
+            f"{rid:<8}{r['status']:<10}{r['final_error']:>11.4f}{settled:>10}{r['mode_switches']:>10}"
+            f"{r.get('saturated_ticks', 0):>11}  " + ", ".join(r["modes_used"])
         )
     if doc.get("steady"):
         lines += [
@@ -133,8 +133,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from formation.deploy.launch import Launch, default_log_path, run_launch
     from formation.deploy.scenario import load_scenario
+    from formation.protocol.keys import FleetKeys
 
     window = _window(args.window)
+    FleetKeys(args.fleet)  # a bad fleet name is bad input, said once, before any process starts
     path = _scenario_path(args)
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     out = Path(args.out) if args.out else default_log_path()
@@ -156,6 +158,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     failures = launch.failed_children()
     if failures:
         print(f"formation: error: process failed: {', '.join(failures)}", file=sys.stderr)
+    if launch.monitor_error:
+        print(f"formation: error: the launcher could not watch the run: {launch.monitor_error}", file=sys.stderr)
     if STOP:
         print(f"formation: interrupted by {STOP.reason}; log: {out}", file=sys.stderr)
     elif not args.json:
@@ -347,13 +351,39 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from formation.analysis.replay import replay
+    from formation.protocol.keys import FleetKeys
     from formation.protocol.transport import ZenohOptions
 
     if not args.speed > 0:
         raise ScenarioError("--speed", "X", f"must be > 0, got {args.speed:g}")
+    if args.fleet is not None:
+        FleetKeys(args.fleet)
     options = ZenohOptions.from_args(args)
     n = replay(Path(args.log), args.speed, options, args.fleet, args.warmup)
     print(f"replay: published {n} samples")
+    return 0
+
+
+def _cmd_scenario(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.scenario import scenario_from_text
+
+    if args.robots < 2:
+        raise ScenarioError("--robots", "N", f"needs at least 2 robots (a leader and a follower), got {args.robots}")
+    if not args.spacing > 0:
+        raise ScenarioError("--spacing", "S", f"must be > 0, got {args.spacing:g}")
+    v_max, omega_max = args.limits if args.limits else (None, 1.0)
+    spec = FleetSpec(
+        args.shape, args.robots, args.spacing, tuple(args.scatter) if args.scatter else None, args.seed,
+        v_max, omega_max, args.lead_speed, args.range, args.duration, args.dt, name=Path(args.out).stem,
+        assign=args.assign,
+    )  # fmt: skip
+    text = scenario_toml(spec)
+    scenario_from_text(text, args.out, Path(args.out).stem)  # what is written must load
+    Path(args.out).write_text(text)
+    print(f"scenario: {args.out}: {args.robots} robots in a {args.shape}, {args.spacing:g} m apart")
     return 0
 
 
@@ -389,7 +419,7 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
     """Option groups shared by several commands, with their choices taken from the code's own constants."""
     from formation.agents.agent import CONTROLLERS
     from formation.protocol.messages import CLOCKS
-    from formation.protocol.transport import add_zenoh_flags
+    from formation.protocol.transport import SERVICES, add_zenoh_flags
     from formation.world.faults import KINDS
 
     def parent() -> argparse.ArgumentParser:
@@ -413,7 +443,7 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "--await",
         dest="await_service",
         action="append",
-        choices=("recorder",),
+        choices=SERVICES,
         metavar="SERVICE",
         help="wait for this service (recorder) to be up before starting",
     )
@@ -431,6 +461,9 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from formation.protocol.messages import CLOCKS
+    from formation.protocol.transport import add_fleet_flag
+
     parser = argparse.ArgumentParser(prog="formation", description=__doc__)
     # Commands that compute and may be abandoned at any point; the process commands manage their own waits.
     parser.set_defaults(interruptible=True)
@@ -453,9 +486,29 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     run.add_argument("--listen", metavar="ENDPOINT", help="the world's endpoint (default: a free loopback port)")
     run.add_argument("--out", metavar="FILE.mcap", help="log file (default: runs/<timestamp>.mcap)")
-    run.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
+    add_fleet_flag(run)
     run.add_argument("--quiet", action="store_true", help="no live progress line")
     run.set_defaults(handler=_cmd_run, interruptible=False)
+
+    from formation.deploy.generate import SHAPES
+
+    gen = sub.add_parser("scenario", help="write a complete scenario for a formation shape from random starts")
+    gen.add_argument("--shape", required=True, choices=SHAPES)
+    gen.add_argument("--robots", required=True, type=int, metavar="N", help="robots, the leader included")
+    gen.add_argument("--spacing", required=True, type=float, metavar="S", help="metres between neighbouring slots")
+    gen.add_argument("--scatter", nargs=2, type=float, metavar=("W", "H"), help="start box (m), centred on the slots")
+    gen.add_argument("--seed", type=int, default=0, help="seed of the start poses (0)")
+    gen.add_argument("--limits", nargs=2, type=float, metavar=("V", "W"), help="v_max, omega_max (2 x lead speed, 1)")
+    gen.add_argument("--lead-speed", type=float, default=2.5, help="the leader's speed (2.5 m/s)")
+    gen.add_argument("--range", type=float, default=math.inf, help="communication range (m; inf)")
+    gen.add_argument("--duration", type=float, default=600.0, help="simulated seconds (600)")
+    gen.add_argument("--dt", type=float, default=0.05, help="time step (0.05 s)")
+    gen.add_argument(
+        "--assign", choices=("nearest", "random"), default="nearest",
+        help="starts to slots: least total squared distance (nearest), or as drawn (random)",
+    )  # fmt: skip
+    gen.add_argument("--out", required=True, metavar="FILE.toml")
+    gen.set_defaults(handler=_cmd_scenario)
 
     swp = command("sweep", "contact-free and converged rates over a grid of channel faults", "scenario", "edits")
     swp.add_argument("--vary", action="append", required=True, metavar="KIND.KEY=V1,V2,...", help="a grid axis")
@@ -521,7 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec = command("record", "record every sample of the fleet to MCAP", "edits", "controller", "faults", "zenoh")
     rec.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
     rec.add_argument("--scenario", help="scenario file to attach to the log")
-    rec.add_argument("--clock", default="", help="the world's clock, noted in the log's metadata")
+    rec.add_argument("--clock", choices=("", *CLOCKS), default="", help="the world's clock, noted in the metadata")
     rec.set_defaults(handler=_cmd_record, interruptible=False)
     return parser
 
@@ -539,9 +592,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             code = args.handler(args)
     except FormationError as exc:
-        said = f"interrupted by {exc}" if exc.exit_code == 130 else f"error: {exc}"
-        print(f"formation: {said}", file=sys.stderr)
+        print(f"formation: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except Interrupted as exc:
+        print(f"formation: interrupted by {exc}", file=sys.stderr)
+        return Interrupted.exit_code
     except BrokenPipeError:
         # The reader went away (formation simulate | head): not an error of ours.
         sys.stderr.close()

@@ -22,11 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation.analysis.log import read_run, segment_path
+from formation.analysis.log import NotALogError, read_run, segment_path
+from formation.analysis.metrics import reference_of
 from formation.analysis.report import summary_from_log
 from formation.deploy.scenario import Scenario
 from formation.protocol.stop import PARENT_ENV, STOP
-from formation.protocol.transport import LOOPBACK_ANY_PORT, ZenohOptions, free_port
+from formation.protocol.transport import LOOPBACK_ANY_PORT, ZenohOptions, free_port, open_session
 from formation.world.faults import Fault
 
 WORLD_LOSS_GRACE = 5.0
@@ -59,9 +60,13 @@ class Launch:
     injected: set[subprocess.Popen[bytes]] = field(default_factory=set)
     """Processes the fault plan killed: their exit is not a failure of the run."""
     stopped: set[subprocess.Popen[bytes]] = field(default_factory=set)
-    """Processes the launcher stopped itself (SIGTERM, SIGKILL): their exit is not a failure either."""
+    """Processes the launcher stopped itself (after a signal, a failure or a lost world): not failures either."""
+    hung: set[subprocess.Popen[bytes]] = field(default_factory=set)
+    """Processes still running after a normal end, which the launcher had to stop: failures."""
     segments: int = 0
     endpoint: str = ""
+    monitor_error: str = ""
+    """Why the launcher's own view of the bus failed, if it did (the run then fails)."""
 
     def _scenario_args(self, *, controller: bool, faults: Iterable[str]) -> list[str]:
         args = ["--scenario", self.scenario_path, "--fleet", self.fleet]
@@ -104,9 +109,11 @@ class Launch:
 
     def failed_children(self) -> list[str]:
         return [
-            f"{name} (exit {p.returncode})"
+            f"{name} (still running after the run ended; stopped)"
+            if p in self.hung
+            else f"{name} (exit {p.returncode})"
             for name, p in self.children.items()
-            if p.returncode not in (None, 0) and p not in self.injected and p not in self.stopped
+            if (p.returncode not in (None, 0) and p not in self.injected and p not in self.stopped) or p in self.hung
         ]
 
     def wait(self, monitor: Monitor | None = None, poll: float = 0.05) -> bool:
@@ -117,6 +124,9 @@ class Launch:
         world_lost_at = None
         while True:
             if STOP:
+                return False
+            if monitor is not None and monitor.error:
+                self.monitor_error = monitor.error
                 return False
             for p in self.children.values():
                 p.poll()
@@ -181,29 +191,38 @@ class Launch:
     def stop(self) -> None:
         """Stop every child, robots and world first and the recorder last; nothing is left running.
 
-        After a normal end the children exit by themselves (the world's end notice); otherwise (a signal, a
-        failed child, a lost world) they are sent SIGTERM at once, and SIGKILL if that does not do.
+        After a normal end the children exit by themselves (the world's end notice), and one that does not within
+        END_WAIT is stopped and counted as failed; otherwise (a signal, a failed child, a lost world) they are
+        sent SIGTERM at once, and SIGKILL TERM_WAIT later.
         """
-        ended = self.children["world"].returncode == 0
-        self._end([p for name, p in self.children.items() if name != "recorder"], END_WAIT if ended else 0.0)
-        self._end([self.children["recorder"]], END_WAIT if ended else 0.0)
+        world = self.children.get("world")
+        ended = world is not None and world.returncode == 0
+        self._end([p for name, p in self.children.items() if name != "recorder"], ended)
+        if "recorder" in self.children:
+            self._end([self.children["recorder"]], ended)
 
-    def _end(self, procs: list[subprocess.Popen[bytes]], wait: float) -> None:
+    def _end(self, procs: list[subprocess.Popen[bytes]], ended: bool) -> None:
         for p in procs:
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGCONT)  # a frozen child cannot act on SIGTERM
-        for sig, patience in ((None, wait), (signal.SIGTERM, TERM_WAIT), (signal.SIGKILL, TERM_WAIT)):
+        for sig, patience in (
+            (None, END_WAIT if ended else 0.0),
+            (signal.SIGTERM, TERM_WAIT),
+            (signal.SIGKILL, TERM_WAIT),
+        ):
             running = [p for p in procs if p.poll() is None]
             if not running:
                 return
             for p in running:
                 if sig is not None:
-                    self.stopped.add(p)
+                    (self.hung if ended and not STOP else self.stopped).add(p)
                     with contextlib.suppress(ProcessLookupError):
                         p.send_signal(sig)
             deadline = time.monotonic() + patience
             while time.monotonic() < deadline and any(p.poll() is None for p in running):
+                if STOP and sig is None:
+                    break  # interrupted while waiting for a normal end: stop them now
                 time.sleep(0.02)
 
 
@@ -219,12 +238,13 @@ class Monitor(threading.Thread):
         self.reference = ""
         self.stopping = threading.Event()
         self.outbox: list[tuple[str, str, str]] = []
+        self.error = ""
+        """Why the monitor could not watch the bus ("" while it can): faults would go uninjected."""
 
     def event(self, kind: str, robot: str, detail: str) -> None:
         self.outbox.append((kind, robot, detail))
 
     def run(self) -> None:
-        import zenoh
 
         from formation.protocol.messages import Event
         from formation.protocol.wire import decode_truth, encode_event, encode_stamp
@@ -237,7 +257,7 @@ class Monitor(threading.Thread):
         def keep(sample: Any) -> None:
             self.latest = sample.payload.to_bytes()
 
-        with zenoh.open(options.config()) as session:
+        with open_session(options.config()) as session:
             sub = session.declare_subscriber(keys.truth, keep)
             while not self.stopping.wait(0.02):
                 while self.outbox:
@@ -252,7 +272,8 @@ class Monitor(threading.Thread):
                     continue
                 self.t = truth.t
                 alive = [rid for rid, live in zip(truth.ids, truth.live, strict=True) if live]
-                self.reference = min(alive, key=lambda rid: priorities[rid]) if alive else ""
+                order = [priorities[rid] for rid in truth.ids]
+                self.reference = truth.ids[reference_of(truth.live, order)] if alive else ""
                 if self.show:
                     modes = " ".join(f"{rid}:{m}" for rid, m in zip(truth.ids, truth.modes, strict=True))
                     line = f"t = {truth.t:7.2f} / {total:g} s  alive {len(alive)}/{len(truth.ids)}  {modes}"
@@ -282,8 +303,11 @@ def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tup
         launch.stop()
     summary = None
     if launch.out.exists():
-        log = read_run(launch.out)
-        if log.truths:
+        try:
+            log = read_run(launch.out)
+        except NotALogError:  # the recorder died before it wrote anything: a failed process, said by the caller
+            log = None
+        if log is not None and log.truths:
             summary = summary_from_log(launch.scenario, log, window)
     if STOP:
         return 130, summary

@@ -18,8 +18,10 @@ from typing import Any
 
 from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
 from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
+from formation.agents.progress import ProgressParams
+from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
-from formation.protocol.body import Body
+from formation.protocol.body import Body, Limits
 from formation.protocol.errors import ScenarioError
 from formation.protocol.keys import ID_PATTERN, ID_RULE
 from formation.protocol.tables import Table, describe_value, parse_value
@@ -31,7 +33,7 @@ RULES = ("extended", "paper")
 """`supervisor.rules`: "paper" turns every extension of the supervisor off (docs/reactive.md)."""
 # Defaults come from the dataclasses themselves, so each default lives in one place.
 _SUPERVISOR, _VSS, _ORIENTATION, _LL, _FL = SupervisorParams(), VssGains(), OrientationGains(), LLGains(), FlGains()
-_PERTURBATION, _CHANNEL = Perturbation(robot=""), ChannelParams()
+_PERTURBATION, _CHANNEL, _SAFETY, _PROGRESS = Perturbation(robot=""), ChannelParams(), SafetyParams(), ProgressParams()
 
 
 def bundled(name: str) -> Path:
@@ -78,8 +80,9 @@ class Scenario:
     orientation: OrientationGains
     ll: LLGains
     fl: FlGains
-    v_max: float
-    omega_max: float
+    limits: Limits
+    safety: SafetyParams
+    progress: ProgressParams
     max_age: float
     channel: ChannelParams
     robots: tuple[RobotSpec, ...]
@@ -132,8 +135,10 @@ class Scenario:
             ll=self.ll,
             fl=self.fl,
             supervisor=self.supervisor,
-            v_max=self.v_max,
-            omega_max=self.omega_max,
+            limits=self.limits,
+            safety=self.safety,
+            progress=self.progress,
+            tolerance=self.run.tolerance,
             max_age=self.max_age,
         )
 
@@ -238,6 +243,8 @@ def _with_finish(table: Table, build: Callable[[Table], Any]) -> Any:
     return result
 
 
+LIMIT_KEYS = ("v_max", "omega_max", "a_max", "alpha_max")
+"""[limits]: the motors' bounds (m/s, rad/s, m/s^2, rad/s^2), each inf (unbounded) by default."""
 PAPER_RULES = {"lookahead": 0.0, "min_dwell": 0.0, "release_margin": 0.0}
 """With `rules = "paper"`: no lookahead entry, no minimum dwell, no release margin, and the orientation
 exit at the entry angle ("until aligned"): the supervisor of Section 4.2 alone."""
@@ -246,7 +253,7 @@ exit at the entry angle ("until aligned"): the supervisor of Section 4.2 alone."
 def _supervisor(t: Table, body: Body) -> SupervisorParams:
     rules = t.string("rules", RULES[0], choices=RULES)
     if rules == "paper":
-        for name in (*PAPER_RULES, "orientation_exit_deg"):
+        for name in (*PAPER_RULES, "orientation_exit_deg", "approach"):
             if t.has(name):
                 raise t.fail(name, "cannot be set with rules = 'paper' (which turns every extension off)")
     enter = t.number(
@@ -269,6 +276,7 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
         release_margin=t.number("release_margin", defaults["release_margin"], low=0.0),
         lookahead=t.number("lookahead", defaults["lookahead"], low=0.0),
         min_dwell=t.number("min_dwell", defaults["min_dwell"], low=0.0),
+        approach=t.number("approach", _SUPERVISOR.approach, low=0.0, strict_low=True, finite=False),
     )
     t.finish()
     return params
@@ -295,7 +303,28 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         delta=body_t.number("delta", low=0.0),
     )
     body_t.finish()
-    supervisor = _supervisor(top.table("supervisor"), body)
+    sup_t = top.table("supervisor")
+    supervisor = _supervisor(sup_t, body)
+    safety_t = top.table("safety")
+    paper = sup_t.data.get("rules") == "paper"
+    if paper and safety_t.has("enabled"):
+        raise safety_t.fail("enabled", "cannot be set with supervisor.rules = 'paper' (which turns it off)")
+    safety = SafetyParams(
+        enabled=safety_t.boolean("enabled", not paper),
+        margin=safety_t.number("margin", _SAFETY.margin, low=0.0),
+    )
+    safety_t.finish()
+    progress_t = top.table("progress")
+    if paper and progress_t.has("stuck_time"):
+        raise progress_t.fail("stuck_time", "cannot be set with supervisor.rules = 'paper' (which turns it off)")
+    progress = ProgressParams(
+        stuck_time=progress_t.number(
+            "stuck_time", math.inf if paper else _PROGRESS.stuck_time, low=0.0, strict_low=True, finite=False
+        ),
+        step=progress_t.number("step", _PROGRESS.step, low=0.0, strict_low=True),
+        release=progress_t.number("release", _PROGRESS.release, low=0.0),
+    )
+    progress_t.finish()
 
     gains = top.table("gains")
     vss = _with_finish(
@@ -335,13 +364,14 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
     )
     gains.finish()
 
-    limits = top.table("limits")
-    v_max = limits.number("v_max", math.inf, low=0.0, strict_low=True, finite=False)
-    omega_max = limits.number("omega_max", math.inf, low=0.0, strict_low=True, finite=False)
-    limits.finish()
+    limits_t = top.table("limits")
+    limits = Limits(*(limits_t.number(name, math.inf, low=0.0, strict_low=True, finite=False) for name in LIMIT_KEYS))
+    limits_t.finish()
 
     robots = _robots(top, source)
     _no_overlap(robots, body, source)
+    _within_limits(robots, limits, source)
+    _sampled_loops_converge(run.dt, vss, orientation, ll, fl, source)
     ids = {r.id for r in robots}
 
     chan = top.table("channel")
@@ -386,8 +416,9 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
         orientation=orientation,
         ll=ll,
         fl=fl,
-        v_max=v_max,
-        omega_max=omega_max,
+        limits=limits,
+        safety=safety,
+        progress=progress,
         max_age=max_age,
         channel=channel,
         robots=robots,
@@ -407,7 +438,7 @@ def _robots(top: Table, source: str) -> tuple[RobotSpec, ...]:
         label = entry.get("id") if isinstance(entry, dict) and isinstance(entry.get("id"), str) else index
         t = Table(source, f"robots[{label}]", entry)
         rid = t.string("id")
-        if not ID_PATTERN.match(rid):
+        if not ID_PATTERN.fullmatch(rid):
             raise t.fail("id", f"must be {ID_RULE}, got {rid!r}")
         if rid in seen_ids:
             raise t.fail("id", f"duplicate id {rid!r} (also robots[{seen_ids[rid]}])")
@@ -460,3 +491,37 @@ def _no_overlap(robots: Sequence[RobotSpec], body: Body, source: str) -> None:
                 f"robots[{b.id}].pose",
                 f"starts {rho:.3f} m from {a.id}: the bodies overlap (closer than 2D = {body.contact_distance:g} m)",
             )
+
+
+def _within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> None:
+    """The reference keeps the lead velocity, so the motors must allow it; a follower must be able to match it."""
+    leader = next(r for r in robots if r.role == "leader")
+    v, omega = leader.velocity
+    if abs(v) > limits.v_max:
+        raise ScenarioError(
+            source, "limits.v_max", f"{limits.v_max:g} m/s is below the lead speed {abs(v):g} m/s of {leader.id}: "
+            "the reference keeps its velocity, and no follower could keep up",
+        )  # fmt: skip
+    if abs(omega) > limits.omega_max:
+        raise ScenarioError(
+            source, "limits.omega_max", f"{limits.omega_max:g} rad/s is below the lead turn rate {abs(omega):g} rad/s"
+        )
+
+
+def _sampled_loops_converge(
+    dt: float, vss: VssGains, orientation: OrientationGains, ll: LLGains, fl: FlGains, source: str
+) -> None:
+    """Each law is first order inside its boundary layer, with slope k: the sampled loop's factor 1 - k dt must
+    stay in (0, 1), or the discrete loop overshoots its surface every tick (docs/derivations.md, "Time step")."""
+    slopes = {
+        "gains.vss": max(vss.K[i] + vss.Q[i] / vss.epsilon for i in range(2)),
+        "gains.orientation": orientation.eta2 + orientation.eta1 / orientation.epsilon,
+        "gains.ll": max(ll.Lambda[i] + ll.H[i] / ll.epsilon for i in range(2)),
+        "gains.fl": max(*fl.k, fl.k_theta, *fl.k_ll),
+    }
+    for key, slope in slopes.items():
+        if slope * dt >= 1.0:
+            raise ScenarioError(
+                source, "run.dt", f"{dt:g} s is too long for {key} (slope {slope:.3g} /s): the sampled loop overshoots "
+                f"its sliding surface every tick; use dt < {1.0 / slope:.3g} s",
+            )  # fmt: skip

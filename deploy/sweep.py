@@ -17,7 +17,7 @@ from typing import Any
 
 from formation.analysis.progress import Progress
 from formation.protocol.errors import ScenarioError
-from formation.world.faults import CHANNEL, KINDS
+from formation.world.faults import CHANNEL, KINDS, P
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,15 +49,23 @@ def parse_axis(text: str) -> Axis:
 
 
 def _faults(axes: Sequence[Axis], point: tuple[float, ...]) -> list[str]:
-    grouped: dict[str, list[str]] = {}
+    grouped: dict[str, list[tuple[str, float]]] = {}
     for axis, value in zip(axes, point, strict=True):
-        grouped.setdefault(axis.kind, []).append(f"{axis.key}={value:g}")
+        grouped.setdefault(axis.kind, []).append((axis.key, value))
     out = []
     for kind, items in grouped.items():
-        if kind in ("loss", "duplicate", "reorder") and all(item.endswith("=0") for item in items):
-            continue  # a zero-probability fault changes nothing; leaving it out keeps the baseline exact
-        out.append(" ".join([kind, *items]))
+        # A fault whose only key is a probability, at 0, changes nothing; leaving it out keeps the baseline exact.
+        if [key.name for key in KINDS[kind].keys] == [P.name] and all(value == 0.0 for _, value in items):
+            continue
+        out.append(" ".join([kind, *(f"{key}={value:g}" for key, value in items)]))
     return out
+
+
+def _worker() -> None:
+    """A worker leaves SIGINT to the parent (a terminal's Ctrl-C reaches the whole process group)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _trial(job: tuple[str, list[str], list[str], int]) -> tuple[bool, bool]:
@@ -77,7 +85,7 @@ def sweep(
     jobs = [(path, list(overrides), _faults(axes, p), seed) for p in points for seed in range(1, trials + 1)]
     progress = Progress("sweep", len(jobs))
     results: list[tuple[bool, bool]] = []
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker) as pool:
         for result in pool.imap(_trial, jobs):
             results.append(result)
             progress.advance()

@@ -1,4 +1,5 @@
-"""Robot bodies and the distances of Section 2.3: the one definition of "unsafe" and "contact".
+"""Robot bodies and motors: the distances of Section 2.3 (the one definition of "unsafe" and "contact") and
+the actuator limits that the world enforces and the robots plan within.
 
 Every part that judges a distance (the supervisor's switching, the world's events, the metrics,
 `analyze`, the plots and the viewer channels) asks this class, so that at exactly 2(D + d) a mode
@@ -7,6 +8,7 @@ switch, the unsafe time and the event list agree.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, overload
 
@@ -58,3 +60,48 @@ class Body:
     def contact(self, rho: Any) -> Any:
         """Bodies overlap, for a distance or an array of them."""
         return rho < self.contact_distance
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """The motors: speed bounds and, optionally, how much the speeds may change per second.
+
+    The world enforces them on every command it integrates (`enforce`); the robots plan within them
+    (`scale`, then `enforce`), so that a well-behaved robot's command passes the world unchanged.
+    """
+
+    v_max: float = math.inf
+    omega_max: float = math.inf
+    a_max: float = math.inf
+    alpha_max: float = math.inf
+
+    @property
+    def bounded(self) -> bool:
+        return not all(math.isinf(x) for x in (self.v_max, self.omega_max, self.a_max, self.alpha_max))
+
+    def scale(self, v: float, omega: float) -> tuple[float, float]:
+        """(v, omega) shrunk by one factor until both fit their bounds: the path's curvature is kept."""
+        over = max(abs(v) / self.v_max, abs(omega) / self.omega_max)
+        return (v / over, omega / over) if over > 1.0 else (v, omega)
+
+    def enforce(self, v: float, omega: float, previous: tuple[float, float], dt: float) -> tuple[float, float]:
+        """The command the motors can apply this tick: each speed clamped to its bound and to its rate of
+        change from the previous tick's applied speeds."""
+        v = _clamp(v, -self.v_max, self.v_max)
+        omega = _clamp(omega, -self.omega_max, self.omega_max)
+        if self.a_max < math.inf:
+            v = _clamp(v, previous[0] - self.a_max * dt, previous[0] + self.a_max * dt)
+        if self.alpha_max < math.inf:
+            omega = _clamp(omega, previous[1] - self.alpha_max * dt, previous[1] + self.alpha_max * dt)
+        return v, omega
+
+    def stopping_distance(self, speed: float, dt: float) -> float:
+        """How far a robot at `speed` travels before it stands still, braking at a_max from the next tick."""
+        speed = abs(speed)
+        if self.a_max == math.inf:
+            return 0.0
+        return speed * dt + speed * speed / (2.0 * self.a_max)
+
+
+def _clamp(value: float, low: float, high: float) -> float:
+    return low if value < low else (high if value > high else value)

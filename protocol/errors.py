@@ -41,7 +41,10 @@ class TransportError(FormationError, ConnectionError):
     """Zenoh could not be configured or the peers never showed up."""
 
 
-class Interrupted(FormationError, InterruptedError):
-    """SIGINT or SIGTERM arrived while the process was waiting: it shuts down cleanly (exit 130)."""
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived while the process was waiting: it shuts down cleanly (exit 130).
+
+    Not an error, and on purpose not an `Exception`: no `except Exception` around a decoder may swallow it.
+    """
 
     exit_code = 130

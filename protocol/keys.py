@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 from formation.protocol.errors import ScenarioError
 
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,32}")
+"""Use with fullmatch (a `$` would let a trailing newline through)."""
 """Robot ids and fleet names: one chunk of a key expression, safe in file names and on a command line."""
 ID_RULE = "1-32 characters of A-Z, a-z, 0-9, _ or -"
 
@@ -19,7 +20,7 @@ class FleetKeys:
     fleet: str = "default"
 
     def __post_init__(self) -> None:
-        if not ID_PATTERN.match(self.fleet):
+        if not ID_PATTERN.fullmatch(self.fleet):
             raise ScenarioError("--fleet", "fleet", f"must be {ID_RULE}, got {self.fleet!r}")
 
     @property

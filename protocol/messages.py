@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-MODES = ("vr", "orientation", "ll_reference", "ll_follower", "ll_rear", "ll_safe", "lead", "hold", "failed")
-"""Modes a robot reports: the paper's six, plus `lead` (the reference robot), `hold` (no data, v = 0) and
-`failed`, which only the world reports, for a robot it considers dead (stopped, an obstacle to the rest)."""
+MODES = (
+    "vr", "orientation", "ll_reference", "ll_follower", "ll_rear", "ll_safe", "lead", "hold", "failed", "approach",
+)  # fmt: skip
+"""Modes a robot reports: the paper's six, plus `lead` (the reference robot), `hold` (no data, v = 0),
+`failed`, which only the world reports, for a robot it considers dead (stopped, an obstacle to the rest),
+and `approach` (far from its slot, the robot tracks it with its castor: docs/reactive.md)."""
 CLOCKS = ("lockstep", "realtime")
 """How the world's ticks advance: when every live robot has answered, or with the wall clock."""
 
@@ -26,6 +29,14 @@ class Broadcast:
     priority: int
     mode: str
     leaders: tuple[str, ...] = ()
+    ref: Broadcast | None = None
+    """The newest state of the reference this robot knows (the reference's own broadcast, heard directly or
+    relayed): how robots out of the reference's range still learn where it is. Its `t` gives its age."""
+    lead: bool = False
+    """This robot is acting as the reference (the leader, or a follower that took over from a failed one)."""
+    stuck: bool = False
+    """This robot has made no progress towards its slot for a while: robots of lower priority in its way
+    yield to it as if it ranked above them (docs/reactive.md)."""
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -73,7 +84,7 @@ class Event:
 @dataclass(frozen=True, slots=True)
 class Truth:
     """Ground truth for one tick, published by the world: every robot's true pose at the start of the tick
-    and the command it moved under during the tick. Only the recorder consumes it."""
+    and the command its motors applied during the tick. Only the recorder consumes it."""
 
     tick: int
     t: float
@@ -82,3 +93,5 @@ class Truth:
     commands: tuple[tuple[float, float], ...]
     modes: tuple[str, ...]
     live: tuple[bool, ...]
+    saturated: tuple[bool, ...] = ()
+    """Per robot: the motors could not follow its command this tick (empty: none could not)."""

@@ -42,9 +42,9 @@ class StopFlag:
     @contextmanager
     def interruptible(self) -> Iterator[None]:
         """A region that a signal may cut short (by `Interrupted`), entered only if none has arrived yet."""
-        self.check()
-        self._interruptible += 1
+        self._interruptible += 1  # first: a signal from here on raises, one from before is seen by check()
         try:
+            self.check()
             yield
         finally:
             self._interruptible -= 1

@@ -28,6 +28,8 @@ from formation.protocol.wire import encode_map
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
+SERVICES = ("recorder",)
+"""Processes other than robots and the world that a process may wait for (`--await`)."""
 
 
 def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +40,10 @@ def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on")
     group.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (flags override it)")
     group.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="zenoh config entry, VALUE in JSON5")
+    add_fleet_flag(group)
+
+
+def add_fleet_flag(group: Any) -> None:
     group.add_argument("--fleet", default="default", help="fleet name: keys live under formation/<fleet>")
 
 
@@ -61,7 +67,7 @@ class ZenohOptions:
             tuple(args.listen or ()),
             args.config,
             tuple(args.cfg or ()),
-            args.fleet,
+            args.fleet or "default",
         )
 
     @property

@@ -25,7 +25,7 @@ MAX_TICK = 1 << 53
 
 
 def _pose_map(b: Broadcast) -> dict[str, Any]:
-    return {
+    doc = {
         "id": b.id,
         "tick": b.tick,
         "t": b.t,
@@ -38,6 +38,13 @@ def _pose_map(b: Broadcast) -> dict[str, Any]:
         "mode": b.mode,
         "leaders": list(b.leaders),
     }
+    if b.ref is not None:
+        doc["ref"] = _pose_map(b.ref)
+    if b.lead:
+        doc["lead"] = True
+    if b.stuck:
+        doc["stuck"] = True
+    return doc
 
 
 def encode_broadcast(b: Broadcast) -> bytes:
@@ -71,22 +78,23 @@ def encode_event(e: Event) -> bytes:
 
 
 def encode_truth(g: Truth) -> bytes:
-    return _pack(
-        {
-            "version": VERSION,
-            "type": "truth",
-            "tick": g.tick,
-            "t": g.t,
-            "ids": list(g.ids),
-            "x": [p[0] for p in g.poses],
-            "y": [p[1] for p in g.poses],
-            "theta": [p[2] for p in g.poses],
-            "v": [c[0] for c in g.commands],
-            "omega": [c[1] for c in g.commands],
-            "mode": list(g.modes),
-            "live": list(g.live),
-        }
-    )
+    doc = {
+        "version": VERSION,
+        "type": "truth",
+        "tick": g.tick,
+        "t": g.t,
+        "ids": list(g.ids),
+        "x": [p[0] for p in g.poses],
+        "y": [p[1] for p in g.poses],
+        "theta": [p[2] for p in g.poses],
+        "v": [c[0] for c in g.commands],
+        "omega": [c[1] for c in g.commands],
+        "mode": list(g.modes),
+        "live": list(g.live),
+    }
+    if g.saturated:  # only when the motors clamped someone: unlimited runs keep the shorter record
+        doc["saturated"] = list(g.saturated)
+    return _pack(doc)
 
 
 def encode_stamp(sim_time: float) -> bytes:
@@ -154,6 +162,10 @@ def decode_truth(data: bytes) -> Truth:
     live = doc.get("live")
     if not isinstance(live, list) or len(live) != n or not all(isinstance(flag, bool) for flag in live):
         raise DecodeError(f"live: must be an array of {n} booleans")
+    saturated = doc.get("saturated", [])
+    flags = isinstance(saturated, list) and all(isinstance(s, bool) for s in saturated)
+    if not flags or len(saturated) not in (0, n):
+        raise DecodeError(f"saturated: must be an array of {n} booleans")
     return Truth(
         _tick(doc, "tick"),
         _number(doc, "t"),
@@ -162,6 +174,7 @@ def decode_truth(data: bytes) -> Truth:
         tuple(zip(columns["v"], columns["omega"], strict=True)),
         tuple(_mode({"mode": m}, f"mode[{i}].") for i, m in enumerate(modes)),
         tuple(live),
+        tuple(saturated),
     )
 
 
@@ -201,11 +214,19 @@ def _as_map(value: Any, where: str) -> dict[str, Any]:
 _POSE_NUMBERS = ("t", "x", "y", "theta", "v", "omega")
 
 
-def _broadcast(doc: dict[str, Any], where: str) -> Broadcast:
+def _broadcast(doc: dict[str, Any], where: str, relayed: bool = False) -> Broadcast:
     leaders = doc.get("leaders")
     if not isinstance(leaders, list) or len(leaders) > MAX_LEADERS or not all(isinstance(s, str) for s in leaders):
         raise DecodeError(f"{where}leaders: must be an array of at most {MAX_LEADERS} strings")
     t, x, y, theta, v, omega = _numbers(doc, _POSE_NUMBERS, where)
+    ref = None
+    if "ref" in doc:
+        if relayed:  # a relayed state carries no relay of its own: one level, bounded size
+            raise DecodeError(f"{where}ref: a relayed reference state cannot relay another")
+        ref = _broadcast(_as_map(doc["ref"], f"{where}ref"), f"{where}ref.", relayed=True)
+    lead, stuck = doc.get("lead", False), doc.get("stuck", False)
+    if not isinstance(lead, bool) or not isinstance(stuck, bool):
+        raise DecodeError(f"{where}lead, stuck: must be booleans")
     return Broadcast(
         _text(doc, "id", where=where),
         _tick(doc, "tick", where),
@@ -218,6 +239,9 @@ def _broadcast(doc: dict[str, Any], where: str) -> Broadcast:
         _tick(doc, "priority", where),
         _mode(doc, where),
         tuple(s[:MAX_TEXT] for s in leaders),
+        ref,
+        lead,
+        stuck,
     )
 
 

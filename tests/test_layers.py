@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("protocol", "agents", "world", "analysis", "deploy")
-SCENARIO_MODEL = {"formation.deploy.scenario"}
+SCENARIO_MODEL = {"formation.deploy.scenario", "formation.deploy.generate"}
 """deploy/ holds the scenario model (below analysis) and the commands and processes (the top)."""
 LAYERS = {"protocol": 0, "agents": 1, "world": 1, "scenario": 2, "analysis": 3, "top": 4}
 INDEPENDENT = {frozenset(("agents", "world"))}
@@ -34,15 +34,30 @@ def modules() -> dict[str, Path]:
 
 
 def imports(path: Path) -> list[tuple[int, str]]:
-    """(line, module) of every import in the file, at any depth (function-level imports count too)."""
+    """(line, module) of every import in the file, at any depth (function-level imports count too), and of
+    every importlib.import_module("...") call; a relative import is reported as "<relative>"."""
     tree = ast.parse(path.read_text(), str(path))
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             found += [(node.lineno, alias.name) for alias in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            found.append((node.lineno, node.module))
+        elif isinstance(node, ast.ImportFrom):
+            found.append((node.lineno, (node.module or "") if node.level == 0 else "<relative>"))
+        elif (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Attribute)
+            and node.func.attr == "import_module"
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+        ):
+            found.append((node.lineno, str(node.args[0].value)))
     return found
+
+
+def test_no_module_imports_relatively() -> None:
+    """Every import names its layer in full, so that the layer test below sees it."""
+    relative = [f"{path}:{line}" for path in modules().values() for line, name in imports(path) if name == "<relative>"]
+    assert relative == []
 
 
 def test_every_module_imports_the_project_only_as_formation() -> None:

@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from formation.protocol.body import Body
+from formation.protocol.body import Body, Limits
 from formation.protocol.messages import Broadcast, Event, Observation, Truth
+from formation.protocol.spatial import pairs_within, within
 from formation.protocol.stats import percentiles
 from formation.protocol.unicycle import arc_step, wrap_angle
 from formation.world.faults import REORDER_MAX_TICKS, Fault
@@ -78,6 +79,8 @@ class WorldParams:
     body: Body = field(default_factory=Body)
     priorities: tuple[int, ...] = ()
     """Per robot in ids order: what the world says of a robot it has failed (an obstacle of that priority)."""
+    limits: Limits = field(default_factory=Limits)
+    """The motors' bounds, enforced on every command the world integrates."""
 
 
 @dataclass
@@ -112,12 +115,16 @@ Proximity = frozenset[tuple[str, str, str]]
 
 @dataclass(frozen=True, slots=True)
 class WorldState:
-    """Ground truth between two ticks: the poses, the broadcasts in flight and which pairs are close."""
+    """Ground truth between two ticks: the poses, the speeds the motors ran at in the last tick, the broadcasts
+    in flight, which pairs are close and which robots' commands the motors could not follow."""
 
     tick: int
     poses: tuple[Pose, ...]
     pending: Pending = field(default_factory=dict)
     close: Proximity = frozenset()
+    velocities: tuple[tuple[float, float], ...] = ()
+    """Applied (v, omega) of the last tick, per robot (empty before the first): where rate limits start."""
+    saturated: frozenset[str] = frozenset()
 
     def time(self, dt: float) -> float:
         return self.tick * dt
@@ -139,14 +146,26 @@ class WorldConfig:
         return np.random.default_rng(self.seed)
 
 
-def integrate(params: WorldParams, state: WorldState, commands: Sequence[tuple[float, float]]) -> WorldState:
-    """Advance every robot by one tick under its command (in ids order), held over the tick."""
+def apply_limits(
+    params: WorldParams, state: WorldState, commands: Sequence[tuple[float, float]]
+) -> tuple[list[tuple[float, float]], list[bool]]:
+    """What the motors apply this tick for each commanded (v, omega), and whether it differs from the command."""
+    limits = params.limits
+    if not limits.bounded:
+        return list(commands), [False] * len(commands)
+    previous = state.velocities or ((0.0, 0.0),) * len(commands)
+    applied = [limits.enforce(v, omega, prev, params.dt) for (v, omega), prev in zip(commands, previous, strict=True)]
+    return applied, [a != c for a, c in zip(applied, commands, strict=True)]
+
+
+def integrate(params: WorldParams, state: WorldState, applied: Sequence[tuple[float, float]]) -> WorldState:
+    """Advance every robot by one tick under its applied command (in ids order), held over the tick."""
     dt = params.dt
     poses = []
-    for (x, y, th), (v, omega) in zip(state.poses, commands, strict=True):
+    for (x, y, th), (v, omega) in zip(state.poses, applied, strict=True):
         nx, ny, nth = arc_step(x, y, th, v, omega, dt)
         poses.append((nx, ny, wrap_angle(nth)))
-    return replace(state, tick=state.tick + 1, poses=tuple(poses))
+    return replace(state, tick=state.tick + 1, poses=tuple(poses), velocities=tuple(applied))
 
 
 def transmit(
@@ -155,23 +174,33 @@ def transmit(
     tick: int,
     broadcasts: Mapping[str, Broadcast],
     rng: np.random.Generator,
+    poses: Sequence[Pose],
 ) -> dict[int, tuple[tuple[Broadcast, ...], ...]]:
-    """Put the broadcasts made at `tick` in flight to every other robot.
+    """Put the broadcasts made at `tick` in flight to every other robot in range.
 
-    Each link loses a broadcast with p = loss; the active channel faults then drop, delay, duplicate or
-    hold back what crosses their links (random draws only while a fault is active, so a plan without
-    faults leaves the run exactly as it was).
+    A broadcast reaches the robots within the communication range of its sender when it is sent (`poses`, the
+    true poses of that tick; a spatial grid finds them), each link losing it with p = loss; the active channel
+    faults then drop, delay, duplicate or hold back what crosses their links (random draws only while a fault
+    is active, so a plan without faults leaves the run exactly as it was).
     """
     channel = params.channel
     dt = params.dt
     due = tick + channel.lag_ticks(dt)
     faults = channel.active_faults(tick * dt)
-    outgoing = [broadcasts[rid] for rid in params.ids if rid in broadcasts]
+    ranges = [f for f in faults if f.kind == "range"]
+    sending = {rid: broadcasts[rid] for rid in params.ids if rid in broadcasts}
     n = len(params.ids)
+    reach = within(poses, channel.range) if math.isfinite(channel.range) else None
     rows: dict[int, list[list[Broadcast]]] = {}
     for i, rid in enumerate(params.ids):
-        for b in outgoing:
-            if b.id == rid or (channel.loss > 0.0 and rng.random() < channel.loss):
+        senders = params.ids if reach is None else [params.ids[j] for j in reach[i]]
+        for sender in senders:
+            b = sending.get(sender)
+            if b is None or sender == rid:
+                continue
+            if ranges and _out_of_range(ranges, poses, params.ids.index(sender), i, sender, rid):
+                continue
+            if channel.loss > 0.0 and rng.random() < channel.loss:
                 continue
             if not faults:
                 rows.setdefault(due, [[] for _ in range(n)])[i].append(b)
@@ -185,6 +214,12 @@ def transmit(
     if due not in out:
         out[due] = tuple(() for _ in range(n))
     return out
+
+
+def _out_of_range(ranges: list[Fault], poses: Sequence[Pose], j: int, i: int, sender: str, receiver: str) -> bool:
+    """Whether an active range fault on this link puts the receiver out of the sender's reach."""
+    reach = min((f.range for f in ranges if f.on_link(sender, receiver)), default=math.inf)
+    return math.hypot(poses[i][0] - poses[j][0], poses[i][1] - poses[j][1]) > reach
 
 
 def _through_faults(
@@ -230,9 +265,7 @@ def observe(
             arriving[i].extend(row)
     perturbed = {p.robot: p for p in channel.perturbations}
     faults = channel.active_faults(t)
-    ranges = [f for f in faults if f.kind == "range"]
     bursts = [f for f in faults if f.kind == "noise"]
-    limited = math.isfinite(channel.range) or bool(ranges)
     index = {rid: j for j, rid in enumerate(ids)}
     noisy_own, noisy_neighbour = channel.noisy_own, channel.noisy_neighbour
     observations = {}
@@ -247,12 +280,6 @@ def observe(
         for b in arriving[i]:
             if b.id not in index:
                 continue
-            if limited:
-                xi, yi, _ = state.poses[i]
-                xj, yj, _ = state.poses[index[b.id]]
-                reach = min([channel.range, *(f.range for f in ranges if f.on_link(b.id, rid))])
-                if math.hypot(xi - xj, yi - yj) > reach:
-                    continue
             p = perturbed.get(b.id)
             if p is not None:
                 ox, oy, oth = p.offset(b.t)
@@ -268,7 +295,7 @@ def observe(
 
 
 def _replace_pose(b: Broadcast, pose: Pose) -> Broadcast:
-    return Broadcast(b.id, b.tick, b.t, pose[0], pose[1], pose[2], b.v, b.omega, b.priority, b.mode, b.leaders)
+    return replace(b, x=pose[0], y=pose[1], theta=pose[2])
 
 
 def proximity_events(
@@ -279,16 +306,14 @@ def proximity_events(
     body = params.body
     now = set()
     events = []
-    for i in range(len(ids)):
-        xi, yi, _ = poses[i]
-        for j in range(i + 1, len(ids)):
-            dist = math.hypot(poses[j][0] - xi, poses[j][1] - yi)
-            for level, close in (("contact", body.contact(dist)), ("unsafe", body.unsafe(dist))):
-                if close:
-                    key = (level, ids[i], ids[j])
-                    now.add(key)
-                    if key not in before:
-                        events.append(Event(level, t, ids[i], f"{ids[i]}-{ids[j]} at {dist:.3f} m"))
+    for i, j in pairs_within(poses, body.unsafe_distance):
+        dist = math.hypot(poses[j][0] - poses[i][0], poses[j][1] - poses[i][1])
+        for level, close in (("contact", body.contact(dist)), ("unsafe", body.unsafe(dist))):
+            if close:
+                key = (level, ids[i], ids[j])
+                now.add(key)
+                if key not in before:
+                    events.append(Event(level, t, ids[i], f"{ids[i]}-{ids[j]} at {dist:.3f} m"))
     return events, frozenset(now)
 
 
@@ -320,11 +345,21 @@ def finish_tick(
     broadcasts: Mapping[str, Broadcast],
     rng: np.random.Generator,
 ) -> TickResult:
-    """Finish the tick: its ground truth, its proximity events, the broadcasts put in flight, and the
-    integration under the applied commands (in ids order)."""
+    """Finish the tick: the motors' limits on the commands (in ids order), its ground truth, its proximity and
+    saturation events, the broadcasts put in flight, and the integration under the applied commands."""
     t = state.time(params.dt)
-    truth = Truth(state.tick, t, params.ids, state.poses, tuple(commands), tuple(modes), tuple(live))
+    applied, saturated = apply_limits(params, state, commands)
+    truth = Truth(
+        state.tick, t, params.ids, state.poses, tuple(applied), tuple(modes), tuple(live),
+        tuple(saturated) if any(saturated) else (),
+    )  # fmt: skip
     events, close = proximity_events(params, state.poses, t, state.close)
-    pending = transmit(params, state.pending, state.tick, broadcasts, rng)
-    moved = integrate(params, state, commands)
-    return TickResult(replace(moved, pending=pending, close=close), truth, tuple(events))
+    now_saturated = frozenset(rid for rid, s in zip(params.ids, saturated, strict=True) if s)
+    for i, rid in enumerate(params.ids):
+        if rid in now_saturated and rid not in state.saturated:
+            (v, omega), (av, aomega) = commands[i], applied[i]
+            detail = f"commanded ({v:.3f}, {omega:.3f}), applied ({av:.3f}, {aomega:.3f})"
+            events.append(Event("saturation", t, rid, detail))
+    pending = transmit(params, state.pending, state.tick, broadcasts, rng, state.poses)
+    moved = integrate(params, state, applied)
+    return TickResult(replace(moved, pending=pending, close=close, saturated=now_saturated), truth, tuple(events))

@@ -46,7 +46,7 @@ def test_a_lost_broadcast_is_bridged_instead_of_dropping_to_hold() -> None:
     sc = scenario("column")
     cfg = sc.agent_config("F1")
     r = sc.robot("R")
-    leader = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead")
+    leader = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead", lead=True)
     first = agent_step(cfg, AgentState(), Observation("F1", 1, 0.01, *sc.robot("F1").pose, (leader,)))
     second = agent_step(cfg, first.state, Observation("F1", 2, 0.02, *sc.robot("F1").pose, ()))
     assert first.command.mode != "hold" and second.command.mode == first.command.mode
@@ -90,7 +90,54 @@ def test_a_non_finite_command_is_replaced_by_a_stop_and_said() -> None:
     sc = scenario("column")
     cfg = sc.agent_config("F1")
     r = sc.robot("R")
-    leader = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead")
+    leader = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead", lead=True)
     out = agent_step(cfg, AgentState(), Observation("F1", 1, 0.01, -1e308, 1e308, 0.0, (leader,)))
     assert (out.command.v, out.command.omega) == (0.0, 0.0)
     assert [e.kind for e in out.events if e.kind == "nonfinite_command"] == ["nonfinite_command"]
+
+
+def test_a_follower_out_of_the_leaders_range_learns_the_reference_from_a_relay() -> None:
+    sc = scenario("column")
+    cfg = sc.agent_config("F2")
+    r = sc.robot("R")
+    lead = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead", lead=True)
+    # F1 heard R and relays it; F2 hears only F1.
+    f1 = Broadcast("F1", 0, 0.0, 70.0, -10.0, 0.0, 2.5, 0.0, 1, "vr", ref=lead)
+    out = agent_step(cfg, AgentState(), Observation("F2", 1, 0.01, *sc.robot("F2").pose, (f1,)))
+    assert out.command.mode != "hold" and out.broadcast.ref is not None and out.broadcast.ref.id == "R"
+    direct = agent_step(cfg, AgentState(), Observation("F2", 1, 0.01, *sc.robot("F2").pose, (lead, f1)))
+    assert (out.command.v, out.command.omega) == (direct.command.v, direct.command.omega)
+
+
+def test_a_relayed_reference_ages_against_max_age_like_a_direct_broadcast() -> None:
+    sc = scenario("column")
+    cfg = sc.agent_config("F2")
+    r = sc.robot("R")
+    old = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead", lead=True)
+    # F1's broadcast is fresh, but the reference state it relays is older than max_age (0.5 s).
+    f1 = Broadcast("F1", 60, 0.6, 70.0, -10.0, 0.0, 2.5, 0.0, 1, "vr", ref=old)
+    out = agent_step(cfg, AgentState(), Observation("F2", 61, 0.61, *sc.robot("F2").pose, (f1,)))
+    assert out.command.mode == "hold" and (out.command.v, out.command.omega) == (0.0, 0.0)
+
+
+def test_only_a_robot_that_says_it_leads_is_a_reference() -> None:
+    sc = scenario("column")
+    f1 = Broadcast("F1", 0, 0.0, 70.0, -10.0, 0.0, 2.5, 0.0, 1, "vr")
+    out = agent_step(sc.agent_config("F2"), AgentState(), Observation("F2", 1, 0.01, *sc.robot("F2").pose, (f1,)))
+    assert out.command.mode == "hold"
+
+
+def test_a_robot_without_progress_says_it_is_stuck_and_ranks_above_followers() -> None:
+    sc = scenario("column", "progress.stuck_time=0.5")
+    cfg = sc.agent_config("F2")
+    r = sc.robot("R")
+    state, stuck = AgentState(), None
+    for k in range(1, 80):
+        t = k * 0.01
+        lead = Broadcast("R", k - 1, t - 0.01, *r.pose, 0.0, 0.0, 0, "lead", lead=True)  # R stands still
+        # F2 is held where it is (as if boxed in): the same pose every tick, far from its slot.
+        out = agent_step(cfg, state, Observation("F2", k, t, 50.0, -15.0, 0.0, (lead,)))
+        state = out.state
+        if stuck is None and out.broadcast.stuck:
+            stuck = (t, [e for e in out.events if e.kind == "stuck"])
+    assert stuck is not None and stuck[0] == pytest.approx(0.5 + 0.01, abs=0.011) and len(stuck[1]) == 1

@@ -128,14 +128,13 @@ def test_lookahead_enters_before_the_unsafe_distance() -> None:
     assert away.mode == "vr"
 
 
-def test_lookahead_while_turning_on_the_spot_uses_the_standstill() -> None:
+def test_lookahead_predicts_with_the_command_of_the_tracking_mode() -> None:
     f1 = Peer("F1", 70.0, -10.0, math.pi, 6.0, 0.0, 1)  # F1 drives at us at 6 m/s
     pose = (58.0, -10.0, 0.0)
-    turning = SupervisorState("orientation")
-    # The VR command would flee at 7 m/s, but an orientation-tracking robot stands still.
+    # Tracking that flees at 7 m/s keeps clear; tracking that turns on the spot would be caught within 1 s.
     _, fleeing = run(pose, (0.0, 15.0), [f1], cmd=(-7.0, 0.0), params=BEYOND)
     assert fleeing.mode == "vr"
-    _, decision = run(pose, (0.0, 15.0), [f1], cmd=(-7.0, 0.0), params=BEYOND, state=turning, e_theta=2.0)
+    _, decision = run(pose, (0.0, 15.0), [f1], cmd=(0.0, 0.3), params=BEYOND)
     assert decision.mode == "ll_follower"
 
 

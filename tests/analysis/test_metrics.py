@@ -58,3 +58,20 @@ def test_steady_statistics_over_a_window() -> None:
     assert dx["mean"] == pytest.approx(15.2)
     assert dx["amplitude"] == pytest.approx(2.0)
     assert doc["steady"]["F"]["dy"] == {"mean": 0.0, "amplitude": 0.0}
+
+
+def test_compare_and_summarize_give_the_same_steady_state_over_the_same_rows() -> None:
+    """Both skip the ticks at which a follower was itself the reference (here F, once R has failed)."""
+    from formation.analysis.report import steady_state
+
+    gaps = np.linspace(1.0, -1.0, 10)
+    base = straight(10, gaps)
+    reference = base.reference.copy()
+    reference[7:] = 1  # R failed at t = 7: F became the reference
+    traj = Trajectory(base.ids, base.dt, base.ticks, base.poses, base.modes, reference, base.offsets)
+    window = (2.0, 9.0)
+    summary = summarize(traj, PARAMS, window)["steady"]["F"]
+    compared = steady_state(traj, window)["F"]
+    for axis in ("dx", "dy", "dtheta"):
+        assert {k: compared[axis][k] for k in ("mean", "amplitude")} == summary[axis]
+    assert summary["dx"]["mean"] == pytest.approx(15.0 + float(np.mean(gaps[2:7])))

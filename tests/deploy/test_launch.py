@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -14,7 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from formation.analysis.log import read_run
+from formation.analysis.log import NotALogError, read_run
 from formation.deploy.launch import WORLD_LOSS_GRACE
 from formation.deploy.scenario import bundled
 from formation.protocol.transport import free_port
@@ -33,8 +34,9 @@ def wait_for_truth(path: Path, count: int, timeout: float = 120.0) -> None:
     """Until the recorder has flushed `count` ground-truth samples (read from its unfinished file)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if path.exists() and len(read_run(path).truths) >= count:
-            return
+        with contextlib.suppress(NotALogError):  # nothing flushed yet
+            if path.exists() and len(read_run(path).truths) >= count:
+                return
         time.sleep(0.2)
     raise AssertionError(f"{path} never reached {count} ground-truth samples")
 
@@ -99,13 +101,29 @@ def test_a_signal_at_start_up_or_shutdown_exits_130_without_a_traceback(
     if phase == "start-up":
         _wait_until(lambda: role_pids(fleet, "record"))  # the launcher is spawning its children
     else:
-        _wait_until(lambda: log_path.exists() and role_pids(fleet, "world"))
-        _wait_until(lambda: not role_pids(fleet, "world"))  # the run is over; the launcher is shutting down
+        (recorder,) = _wait_for(lambda: role_pids(fleet, "record"))
+        _wait_until(lambda: role_pids(fleet, "world"))
+        _wait_until(lambda: not role_pids(fleet, "world"))  # the run is over
+        # A recorder that does not exit holds the launcher in its shutdown (it waits up to END_WAIT for it).
+        os.kill(recorder, signal.SIGSTOP)
+        time.sleep(0.5)
     run.send_signal(sig)
     _, err = run.communicate(timeout=60)
     assert run.returncode == 130, err
     assert "Traceback" not in err and f"interrupted by {sig.name}" in err
     assert fleet.pids() == []
+    if phase == "shutdown":
+        assert read_run(log_path).complete  # continued and asked to finish, the recorder finished its file
+
+
+def _wait_for(found, timeout: float = 60.0):  # type: ignore[no-untyped-def]
+    """Until `found()` returns something non-empty; returns it."""
+    deadline = time.monotonic() + timeout
+    while not (value := found()):
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out")
+        time.sleep(0.01)
+    return value
 
 
 def test_the_children_die_with_the_launcher_even_after_sigkill(fleet: Fleet, tmp_path: Path) -> None:
@@ -228,6 +246,17 @@ SHADOWS = {
     "agents.py": "import sys; open('SHADOWED', 'w').write('agents'); sys.exit(99)\n",
     "world/__init__.py": "import sys; open('SHADOWED', 'w').write('world'); sys.exit(99)\n",
 }
+SHADOW_DEPENDENCY = """
+import importlib, os, sys
+here = os.path.dirname(os.path.abspath(__file__))
+if os.environ.get("FORMATION_PARENT_PID"):  # a child of the launcher imported this instead of the real zenoh
+    open(os.path.join(here, "SHADOWED"), "w").write("zenoh in " + " ".join(sys.argv))
+    sys.exit(99)
+# The launcher itself (started as the console script, which gets no cwd on its path) steps aside.
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != here]
+del sys.modules["zenoh"]
+sys.modules["zenoh"] = importlib.import_module("zenoh")
+"""
 
 
 def test_user_modules_named_like_the_layers_cannot_shadow_the_project(fleet: Fleet, cli: Cli, tmp_path: Path) -> None:
@@ -252,17 +281,41 @@ def test_user_modules_named_like_the_layers_cannot_shadow_the_project(fleet: Fle
     assert fleet.pids() == []
 
 
+def test_the_children_import_their_dependencies_neither_from_the_cwd_nor_from_pythonpath(
+    fleet: Fleet, tmp_path: Path
+) -> None:
+    """A `zenoh.py` where the user stands and on PYTHONPATH would be imported by a child started without
+    -E -P; the children are, so the run never sees it."""
+    shadow = tmp_path / "user"
+    shadow.mkdir()
+    (shadow / "zenoh.py").write_text(SHADOW_DEPENDENCY)
+    script = Path(sys.executable).parent / "formation"
+    command = [str(script)] if script.exists() else ["formation"]
+    run = subprocess.run(
+        [*command, "run", COLUMN, "--set", "run.duration=3", "--json", "--quiet", "--out", str(tmp_path / "r.mcap"),
+         "--fleet", fleet.name],
+        cwd=shadow, env={**os.environ, "PYTHONPATH": str(shadow)}, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert not (shadow / "SHADOWED").exists(), (shadow / "SHADOWED").read_text()
+    assert json.loads(run.stdout)["ticks"] == 300
+    assert fleet.pids() == []
+
+
 @pytest.mark.parametrize(
     ("args", "code", "message"),
     [
         (["run", "missing.toml"], 2, "missing.toml: <file>: no such file"),
         (["agent", "--id", "NOPE", "--scenario", COLUMN], 2, "robots: no robot with id 'NOPE'"),
         (["run", COLUMN, "--set", "run.dt=-1"], 2, "run.dt"),
+        (["run", COLUMN, "--fleet", "a b"], 2, "--fleet: fleet: must be"),
+        (["replay", "x.mcap", "--fleet", ""], 2, "--fleet: fleet: must be"),
         (["world", "--scenario", COLUMN, "--cfg", "nonsense"], 2, "--cfg: nonsense: must be KEY:VALUE"),
         (["world", "--scenario", COLUMN, "--fault", "crash robot=F1"], 2, "crash is a process fault"),
         (["simulate", COLUMN, "--fault", "freeze robot=F1 for=1"], 2, "freeze is a process fault"),
         (["analyze", COLUMN], 2, "not an MCAP file"),
         (["analyze", "nothing.mcap"], 2, "nothing.mcap: no such file"),
+        (["simulate", COLUMN, "--out", "/dev/null/x/run.mcap"], 1, "cannot write"),
         (["simulate", COLUMN, "--out", "/proc/formation.mcap"], 1, "cannot write"),
     ],
 )

@@ -224,3 +224,18 @@ def test_paper_rules_turn_every_extension_off_and_refuse_to_mix() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario(bundled("column"), ["supervisor.rules=paper", "supervisor.lookahead=1.0"])
     assert info.value.key == "supervisor.lookahead" and "rules = 'paper'" in info.value.problem
+
+
+def test_motors_slower_than_the_lead_speed_are_rejected() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), ["limits.v_max=2.0"])
+    assert info.value.key == "limits.v_max" and "below the lead speed 2.5" in info.value.problem
+    assert load_scenario(bundled("column"), ["limits.v_max=2.5"]).limits.v_max == 2.5
+
+
+def test_a_step_too_long_for_a_boundary_layer_loop_is_rejected() -> None:
+    # l-l: Lambda + H / epsilon = 0.6 + 0.1 / 0.01 = 10.6 /s, so dt must stay below 1 / 10.6 s.
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), ["run.dt=0.1"])
+    assert info.value.key == "run.dt" and "gains.ll" in info.value.problem
+    load_scenario(bundled("column"), ["run.dt=0.09"])

@@ -89,12 +89,16 @@ def test_same_seed_same_trajectory_and_noise_changes_it() -> None:
     assert not np.array_equal(a.trajectory.poses, c.trajectory.poses)
 
 
-def test_robustness_vss_fluctuates_less_than_fl_at_matched_gain() -> None:
+def test_robustness_vss_fluctuates_less_than_fl_at_k_1_5_but_not_at_k_0_5() -> None:
+    """Section 5.2 and docs/results.md: against FL at the VSS boundary-layer slope (k = 1.5, the default) VSS
+    fluctuates less on every axis; against FL at the slope VSS really has under (40) (k = K = 0.5) it does not."""
     window = (100.0, 200.0)
     vss = simulate(scenario("robustness", controller="vss")).summary(window)["steady"]["F1"]
     fl = simulate(scenario("robustness", controller="fl")).summary(window)["steady"]["F1"]
+    slow = simulate(scenario("robustness", "gains.fl.k=[0.5, 0.5]", controller="fl")).summary(window)["steady"]["F1"]
     for axis in ("dx", "dy", "dtheta"):
         assert vss[axis]["amplitude"] < fl[axis]["amplitude"], axis
+        assert slow[axis]["amplitude"] < vss[axis]["amplitude"], axis
     assert abs(vss["dy"]["mean"] - 10.0) < abs(fl["dy"]["mean"] - 10.0)
 
 
@@ -128,11 +132,14 @@ def test_cli_json_document_has_the_documented_fields(cli: Cli) -> None:
         "unsafe_time",
         "reference_changes",
         "converged",
+        "saturated_ticks",
         "robots",
         "steady",
     }
     assert doc["duration"] == 100.0 and doc["ticks"] == round(100.0 / doc["dt"]) and doc["scenario"] == "line"
-    assert set(doc["robots"]["F2"]) == {"final_error", "settling_time", "mode_switches", "modes_used", "status"}
+    assert set(doc["robots"]["F2"]) == {
+        "final_error", "settling_time", "mode_switches", "modes_used", "status", "saturated_ticks",
+    }  # fmt: skip
     assert set(doc["steady"]["F1"]) == {"dx", "dy", "dtheta"}
 
 

@@ -39,7 +39,7 @@ def deliveries(params: WorldParams, ticks: int, seed: int = 1) -> list[tuple[int
         obs, pending = observe(params, WorldState(k, POSES), pending, rng)
         got += [(k, rid, b.id, b.tick) for rid in IDS for b in obs[rid].neighbours]
         if k < ticks:
-            pending = transmit(params, pending, k, sent(k), rng)
+            pending = transmit(params, pending, k, sent(k), rng, POSES)
     return got
 
 
@@ -90,7 +90,7 @@ def test_range_fault_shrinks_the_reach_and_noise_burst_only_adds_noise_in_its_wi
 def test_a_plan_without_active_faults_draws_nothing_from_the_generator() -> None:
     params = world(Fault("loss", p=0.5, at=100.0))
     rng = np.random.default_rng(9)
-    transmit(params, {}, 0, sent(0), rng)
+    transmit(params, {}, 0, sent(0), rng, POSES)
     assert rng.random() == np.random.default_rng(9).random()
 
 

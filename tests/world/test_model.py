@@ -28,7 +28,7 @@ def broadcast(rid: str, x: float, y: float, t: float = 0.0, priority: int = 0, t
 
 def in_flight(params: WorldParams, state: WorldState, heard: dict[str, Broadcast], rng: np.random.Generator):  # type: ignore[no-untyped-def]
     """The broadcasts of the previous tick, transmitted so that they arrive at state.tick."""
-    return transmit(params, {}, state.tick - 1, heard, rng)
+    return transmit(params, {}, state.tick - 1, heard, rng, state.poses)
 
 
 def test_integrate_is_the_exact_arc_and_a_zero_command_stands_still() -> None:
@@ -69,7 +69,7 @@ def test_noise_is_seeded() -> None:
     params = WorldParams(("A", "B"), 0.01, ChannelParams(own_sigma=(0.1, 0.1, 0.01), neighbour_sigma=(0.2, 0.2, 0.0)))
     state = WorldState(0, ((0.0, 0.0, 0.0), (5.0, 0.0, 0.0)))
     heard = {"A": broadcast("A", 0.0, 0.0), "B": broadcast("B", 5.0, 0.0)}
-    pending = transmit(params, {}, -1, heard, np.random.default_rng(0))
+    pending = transmit(params, {}, -1, heard, np.random.default_rng(0), state.poses)
     one = observe(params, state, pending, np.random.default_rng(5))
     two = observe(params, state, pending, np.random.default_rng(5))
     three = observe(params, state, pending, np.random.default_rng(6))
@@ -81,10 +81,11 @@ def test_noise_is_seeded() -> None:
 def test_delay_holds_a_broadcast_for_its_ticks_then_delivers_it_once(rng: np.random.Generator) -> None:
     params = WorldParams(("A", "B"), 0.01, ChannelParams(delay=0.05))
     assert params.channel.lag_ticks(params.dt) == 6
-    pending = transmit(params, {}, 10, {"A": broadcast("A", 0.0, 0.0, 0.10, tick=10)}, rng)
+    poses = ((0.0, 0.0, 0.0), (5.0, 0.0, 0.0))
+    pending = transmit(params, {}, 10, {"A": broadcast("A", 0.0, 0.0, 0.10, tick=10)}, rng, poses)
     delivered = []
     for tick in range(11, 20):
-        obs, pending = observe(params, WorldState(tick, ((0.0, 0.0, 0.0), (5.0, 0.0, 0.0))), pending, rng)
+        obs, pending = observe(params, WorldState(tick, poses), pending, rng)
         delivered += [(tick, b.id) for b in obs["B"].neighbours]
         assert obs["A"].neighbours == ()
     assert delivered == [(16, "A")]
@@ -99,7 +100,7 @@ def test_loss_drops_each_link_with_its_probability(p: float) -> None:
     rng = np.random.default_rng(3)
     trials, arrived = 400, 0
     for _ in range(trials):
-        rows = transmit(params, {}, 0, heard, rng)[1]
+        rows = transmit(params, {}, 0, heard, rng, [(b.x, b.y, b.theta) for b in heard.values()])[1]
         arrived += sum(len(row) for row in rows)
     links = trials * len(ids) * (len(ids) - 1)
     # The delivered fraction has a binomial standard deviation of at most 0.0056 here: over 5 sigma.

@@ -1,0 +1,261 @@
+"""`formation scenario`: a complete, valid scenario for a formation shape, from its size and spacing.
+
+The slots come from the shape and the spacing (the distance between neighbouring slots); the leader R
+starts at the origin heading along +x at the lead speed, and the followers start at random points of a
+scatter box with random headings, no two closer than 2(D + d) plus a margin. Priorities follow the slots'
+distance from the leader: the nearest slot is filled by the robot of highest priority. Which start goes
+to which slot is the assignment of least total squared distance (so that no two straight paths cross), or
+random with `assign = "random"`.
+
+Slots are VR offsets (r, l): r to the right of the reference, l behind it (docs/derivations.md), so a slot
+is never ahead of the reference (sliding-mode VR tracking needs |r| + l > 0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
+from formation.agents.safety import SafetyParams
+from formation.agents.supervisor import SupervisorParams
+from formation.protocol.body import Body
+from formation.protocol.errors import ScenarioError
+
+SHAPES = ("column", "line", "wedge", "grid", "circle")
+START_MARGIN = 1.0
+"""Metres beyond 2(D + d) between any two start positions."""
+
+
+def slots(shape: str, followers: int, spacing: float) -> list[tuple[float, float]]:
+    """The (r, l) offsets of `followers` slots of a shape, nearest to the leader first."""
+    if shape not in SHAPES:
+        raise ScenarioError("--shape", "shape", f"must be one of {', '.join(SHAPES)}, got {shape!r}")
+    if followers < 1:
+        raise ScenarioError("--robots", "robots", "needs at least 2 robots (a leader and a follower)")
+    out: list[tuple[float, float]] = []
+    if shape == "column":
+        out = [(0.0, k * spacing) for k in range(1, followers + 1)]
+    elif shape == "line":
+        out = [((1 if k % 2 else -1) * ((k + 1) // 2) * spacing, 0.0) for k in range(1, followers + 1)]
+    elif shape == "wedge":
+        # Two arms at 45 degrees behind the leader, neighbouring slots `spacing` apart along each arm.
+        step = spacing / math.sqrt(2.0)
+        out = [((1 if k % 2 else -1) * ((k + 1) // 2) * step, ((k + 1) // 2) * step) for k in range(1, followers + 1)]
+    elif shape == "grid":
+        # A square lattice behind the leader, which stands in its front row (in the middle, or left of the
+        # middle for an even width); rows fill front to back.
+        side = math.ceil(math.sqrt(followers + 1))
+        columns = range(-((side - 1) // 2), side // 2 + 1)
+        cells = [(c * spacing, row * spacing) for row in range(side + 1) for c in columns if (c, row) != (0, 0)]
+        out = sorted(cells, key=lambda c: (c[1], abs(c[0]), c[0]))[:followers]
+        out.sort(key=lambda c: (math.hypot(*c), c[1], c[0]))
+    elif shape == "circle":
+        # A ring through the leader, which is its front point; neighbouring slots `spacing` apart.
+        count = followers + 1
+        radius = spacing / (2.0 * math.sin(math.pi / count))
+        out = [
+            (radius * math.sin(2 * math.pi * k / count), radius * (1.0 - math.cos(2 * math.pi * k / count)))
+            for k in range(1, count)
+        ]
+        out.sort(key=lambda c: (math.hypot(*c), c[0]))
+    return [(round(r, 6), round(l, 6)) for r, l in out]
+
+
+def slot_points(offsets: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Where the slots are at t = 0, with the leader at the origin heading +x: (x, y) = (-l, -r)."""
+    return [(-l, -r) for r, l in offsets]
+
+
+@dataclass(frozen=True, slots=True)
+class FleetSpec:
+    shape: str
+    robots: int
+    spacing: float
+    scatter: tuple[float, float] | None = None
+    """Width and height (m) of the start box, centred on the slots; None: the slots' extent plus 2 spacings."""
+    seed: int = 0
+    v_max: float | None = None
+    """None: twice the lead speed."""
+    omega_max: float = 1.0
+    lead_speed: float = 2.5
+    range: float = math.inf
+    duration: float = 600.0
+    dt: float = 0.05
+    body: Body = field(default_factory=Body)
+    name: str = ""
+    assign: str = "nearest"
+    """"nearest": starts matched to slots by least total squared distance; "random": as drawn."""
+    approach: float = 10.0
+    """Metres from its slot beyond which a follower approaches it castor first (docs/reactive.md)."""
+
+
+def start_poses(spec: FleetSpec, offsets: Sequence[tuple[float, float]]) -> list[tuple[float, float, float]]:
+    """The followers' start poses: uniform in the scatter box, random headings, apart by 2(D + d) + margin."""
+    points = slot_points(offsets)
+    xs, ys = [p[0] for p in points] + [0.0], [p[1] for p in points] + [0.0]
+    cx, cy = (max(xs) + min(xs)) / 2.0, (max(ys) + min(ys)) / 2.0
+    if spec.scatter is None:
+        width, height = max(xs) - min(xs) + 2 * spec.spacing, max(ys) - min(ys) + 2 * spec.spacing
+    else:
+        width, height = spec.scatter
+    gap = spec.body.unsafe_distance + START_MARGIN
+    if width * height < 2.0 * len(offsets) * gap * gap:
+        raise ScenarioError(
+            "--scatter", "W H", f"a {width:g} x {height:g} m box is too small for {len(offsets)} robots {gap:g} m apart"
+        )
+    rng = np.random.default_rng(np.random.SeedSequence(spec.seed))
+    taken = [(0.0, 0.0)]
+    poses = []
+    for _ in offsets:
+        for _attempt in range(10000):
+            x = cx + float(rng.uniform(-width / 2, width / 2))
+            y = cy + float(rng.uniform(-height / 2, height / 2))
+            if all(math.dist((x, y), p) > gap for p in taken):
+                break
+        else:
+            raise ScenarioError("--scatter", "W H", f"could not place {len(offsets)} robots {gap:g} m apart in the box")
+        taken.append((x, y))
+        poses.append((round(x, 4), round(y, 4), round(float(rng.uniform(-math.pi, math.pi)), 4)))
+    return poses
+
+
+def least_cost_assignment(cost: Sequence[Sequence[float]]) -> list[int]:
+    """The column assigned to each row of a square cost matrix, at least total cost (Hungarian method,
+    the O(n^3) shortest augmenting path form)."""
+    n = len(cost)
+    inf = math.inf
+    u, v = [0.0] * (n + 1), [0.0] * (n + 1)
+    match = [0] * (n + 1)  # match[column] = row, 1-based; 0 = free
+    way = [0] * (n + 1)
+    for row in range(1, n + 1):
+        match[0] = row
+        column = 0
+        least = [inf] * (n + 1)
+        used = [False] * (n + 1)
+        while True:
+            used[column] = True
+            r = match[column]
+            delta, nxt = inf, 0
+            for j in range(1, n + 1):
+                if not used[j]:
+                    reduced = cost[r - 1][j - 1] - u[r] - v[j]
+                    if reduced < least[j]:
+                        least[j], way[j] = reduced, column
+                    if least[j] < delta:
+                        delta, nxt = least[j], j
+            for j in range(n + 1):
+                if used[j]:
+                    u[match[j]] += delta
+                    v[j] -= delta
+                else:
+                    least[j] -= delta
+            column = nxt
+            if match[column] == 0:
+                break
+        while column:
+            previous = way[column]
+            match[column] = match[previous]
+            column = previous
+    assigned = [0] * n
+    for j in range(1, n + 1):
+        assigned[match[j] - 1] = j - 1
+    return assigned
+
+
+def _vector(values: Sequence[float]) -> str:
+    return "[" + ", ".join(f"{v!r}" for v in values) + "]"
+
+
+def scenario_toml(spec: FleetSpec) -> str:
+    """The scenario file's text: every section written out, so that the file says what the run does."""
+    offsets = slots(spec.shape, spec.robots - 1, spec.spacing)
+    poses = start_poses(spec, offsets)
+    if spec.assign == "nearest":
+        points = slot_points(offsets)
+        cost = [[(p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 for q in points] for p in poses]
+        to_slot = least_cost_assignment(cost)
+        poses = [poses[to_slot.index(k)] for k in range(len(offsets))]
+    elif spec.assign != "random":
+        raise ScenarioError("--assign", "assign", f"must be 'nearest' or 'random', got {spec.assign!r}")
+    v_max = 2.0 * spec.lead_speed if spec.v_max is None else spec.v_max
+    vss, orientation, ll, fl, body = VssGains(), OrientationGains(), LLGains(), FlGains(), spec.body
+    sup, safety = SupervisorParams(), SafetyParams()
+    name = spec.name or f"{spec.shape}{spec.robots}"
+    lines = [
+        f"# {spec.robots} robots in a {spec.shape}, {spec.spacing:g} m apart, from random starts (seed {spec.seed}).",
+        "# Written by `formation scenario`.",
+        "[run]",
+        f'name = "{name}"',
+        f"duration = {spec.duration!r}",
+        f"dt = {spec.dt!r}",
+        f"seed = {spec.seed}",
+        "tolerance = 0.5",
+        "",
+        "[body]",
+        f"D = {body.D!r}",
+        f"d = {body.d!r}",
+        f"delta = {body.delta!r}",
+        "",
+        "[supervisor]",
+        'rules = "extended"',
+        f"orientation_enter_deg = {math.degrees(sup.orientation_enter):g}",
+        f"orientation_exit_deg = {math.degrees(sup.orientation_exit):g}",
+        f"release_margin = {sup.release_margin!r}",
+        f"lookahead = {sup.lookahead!r}",
+        f"min_dwell = {sup.min_dwell!r}",
+        f"approach = {spec.approach!r}",
+        "",
+        "[safety]",
+        f"enabled = {str(safety.enabled).lower()}",
+        f"margin = {safety.margin!r}",
+        "",
+        "[limits]",
+        f"v_max = {v_max!r}",
+        f"omega_max = {spec.omega_max!r}",
+        "",
+        "[channel]",
+        f"range = {spec.range!r}" if math.isfinite(spec.range) else "range = inf",
+        "",
+        "[gains.vss]",
+        f"K = {_vector(vss.K)}",
+        f"Q = {_vector(vss.Q)}",
+        f"epsilon = {vss.epsilon!r}",
+        "",
+        "[gains.orientation]",
+        f"lambda = {orientation.lam!r}",
+        f"eta1 = {orientation.eta1!r}",
+        f"eta2 = {orientation.eta2!r}",
+        f"epsilon = {orientation.epsilon!r}",
+        "",
+        "[gains.ll]",
+        f"H = {_vector(ll.H)}",
+        f"Lambda = {_vector(ll.Lambda)}",
+        f"epsilon = {ll.epsilon!r}",
+        "",
+        "[gains.fl]",
+        f"k = {_vector(fl.k)}",
+        f"k_theta = {fl.k_theta!r}",
+        f"k_ll = {_vector(fl.k_ll)}",
+        "",
+        "[[robots]]",
+        'id = "R"',
+        'role = "leader"',
+        "priority = 0",
+        "pose = [0.0, 0.0, 0.0]",
+        f"velocity = [{spec.lead_speed!r}, 0.0]",
+    ]
+    for k, ((r, l), pose) in enumerate(zip(offsets, poses, strict=True), start=1):
+        lines += [
+            "",
+            "[[robots]]",
+            f'id = "F{k}"',
+            'role = "follower"',
+            f"priority = {k}",
+            f"pose = {_vector(pose)}",
+            f"offset = {_vector((r, l))}",
+        ]
+    return "\n".join(lines) + "\n"

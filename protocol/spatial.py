@@ -1,0 +1,40 @@
+"""Who is near whom: a uniform grid over the plane, so that finding every pair within a radius costs about
+one look at each point's own and adjacent cells instead of a look at every pair."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+
+def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]]:
+    """For each point, the indices of the other points at most `radius` away (ascending).
+
+    An infinite radius gives every other point. Only the first two coordinates count.
+    """
+    n = len(points)
+    if not math.isfinite(radius):
+        return [[j for j in range(n) if j != i] for i in range(n)]
+    cell = max(radius, 1e-6)  # any cell at least the radius wide finds every pair in adjacent cells
+    grid: dict[tuple[int, int], list[int]] = {}
+    keys = []
+    for i, p in enumerate(points):
+        key = (math.floor(p[0] / cell), math.floor(p[1] / cell))
+        keys.append(key)
+        grid.setdefault(key, []).append(i)
+    found: list[list[int]] = [[] for _ in range(n)]
+    for i, (cx, cy) in enumerate(keys):
+        xi, yi = points[i][0], points[i][1]
+        near = found[i]
+        for gx in (cx - 1, cx, cx + 1):
+            for gy in (cy - 1, cy, cy + 1):
+                for j in grid.get((gx, gy), ()):
+                    if j != i and math.hypot(points[j][0] - xi, points[j][1] - yi) <= radius:
+                        near.append(j)
+        near.sort()
+    return found
+
+
+def pairs_within(points: Sequence[tuple[float, ...]], radius: float) -> list[tuple[int, int]]:
+    """Every pair (i, j), i < j, at most `radius` apart, in ascending order."""
+    return [(i, j) for i, near in enumerate(within(points, radius)) for j in near if j > i]

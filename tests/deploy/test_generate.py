@@ -1,0 +1,75 @@
+"""`formation scenario`: every shape gives a complete, valid scenario with its slots and safe random starts."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+
+import pytest
+
+from formation.deploy.generate import SHAPES, FleetSpec, least_cost_assignment, scenario_toml, slot_points, slots
+from formation.deploy.scenario import load_scenario, scenario_from_text
+from tests.conftest import Cli
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("robots", [3, 9, 30])
+def test_every_shape_writes_a_valid_scenario(shape: str, robots: int) -> None:
+    spec = FleetSpec(shape, robots, 20.0, seed=robots, range=80.0)
+    sc = scenario_from_text(scenario_toml(spec), "generated", f"{shape}{robots}")
+    assert len(sc.robots) == robots and sc.leader.pose == (0.0, 0.0, 0.0)
+    assert sc.limits.v_max == 2 * spec.lead_speed and sc.limits.omega_max == 1.0
+    assert sc.channel.range == 80.0 and math.isfinite(sc.run.duration)
+    gap = sc.body.unsafe_distance
+    for a, b in itertools.combinations(sc.robots, 2):
+        assert math.dist(a.pose[:2], b.pose[:2]) > gap  # and the margin: START_MARGIN
+    offsets = [f.offset for f in sorted(sc.followers, key=lambda f: f.priority)]
+    assert offsets == sorted(offsets, key=lambda o: math.hypot(*o))  # nearest slot, highest priority
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_slots_are_spacing_apart_and_never_ahead_of_the_reference(shape: str) -> None:
+    offsets = slots(shape, 11, 15.0)
+    points = [(0.0, 0.0), *slot_points(offsets)]
+    nearest = [min(math.dist(p, q) for q in points if q is not p) for p in points]
+    assert min(nearest) == pytest.approx(15.0, rel=1e-6)  # the spacing is the distance between neighbours
+    assert all(abs(r) + l > 0.0 for r, l in offsets)  # VSS VR tracking exists for every slot
+
+
+def test_starts_go_to_the_slots_by_least_total_squared_distance() -> None:
+    spec = FleetSpec("wedge", 6, 20.0, seed=3)
+    sc = scenario_from_text(scenario_toml(spec), "generated", "wedge6")
+    starts = [f.pose[:2] for f in sc.followers]
+    targets = slot_points([f.offset for f in sc.followers])
+    cost = sum(math.dist(s, t) ** 2 for s, t in zip(starts, targets, strict=True))
+    best = min(
+        sum(math.dist(starts[i], targets[j]) ** 2 for i, j in enumerate(perm))
+        for perm in itertools.permutations(range(len(starts)))
+    )
+    assert cost == pytest.approx(best)
+
+
+def test_the_assignment_is_optimal_on_random_costs() -> None:
+    import numpy as np
+
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 4, 6):
+        cost = rng.random((n, n)).tolist()
+        got = least_cost_assignment(cost)
+        best = min(itertools.permutations(range(n)), key=lambda p: sum(cost[i][p[i]] for i in range(n)))
+        assert sum(cost[i][got[i]] for i in range(n)) == pytest.approx(sum(cost[i][best[i]] for i in range(n)))
+
+
+@pytest.mark.process
+def test_the_command_writes_a_file_that_simulate_runs(cli: Cli, tmp_path: Path) -> None:
+    out = tmp_path / "grid9.toml"
+    made = cli("scenario", "--shape", "grid", "--robots", "9", "--spacing", "20", "--seed", "5",
+               "--limits", "5", "1", "--range", "80", "--duration", "30", "--out", str(out))  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    assert load_scenario(out).run.duration == 30.0
+    ran = cli("simulate", str(out), "--json")
+    assert ran.returncode == 0, ran.stderr
+    bad = cli("scenario", "--shape", "grid", "--robots", "9", "--spacing", "20", "--scatter", "10", "10",
+              "--out", str(tmp_path / "x.toml"))  # fmt: skip
+    assert bad.returncode == 2 and "too small" in bad.stderr and bad.stderr.count("\n") == 1

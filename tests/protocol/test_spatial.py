@@ -1,0 +1,23 @@
+"""The spatial grid finds exactly the pairs a look at every pair would."""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import given
+from hypothesis import strategies as st
+
+from formation.protocol.spatial import pairs_within, within
+
+points = st.lists(st.tuples(st.floats(-200, 200), st.floats(-200, 200)), max_size=60)
+
+
+@given(points, st.floats(0.0, 150.0))
+def test_within_is_the_brute_force_answer(pts: list[tuple[float, float]], radius: float) -> None:
+    expected = [[j for j, q in enumerate(pts) if j != i and math.dist(p, q) <= radius] for i, p in enumerate(pts)]
+    assert within(pts, radius) == expected
+    assert pairs_within(pts, radius) == [(i, j) for i, near in enumerate(expected) for j in near if j > i]
+
+
+def test_an_infinite_radius_reaches_everyone() -> None:
+    assert within([(0.0, 0.0), (1e6, 0.0), (0.0, -1e6)], math.inf) == [[1, 2], [0, 2], [0, 1]]

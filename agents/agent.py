@@ -72,6 +72,22 @@ class AgentConfig:
     tolerance: float = 0.5
     """Metres from its slot within which a follower is where it should be."""
     max_age: float = DEFAULT_MAX_AGE
+    neighbour_radius: float = -1.0
+    """Override of `relevance` (negative: derived from the limits, the normal case)."""
+
+    @property
+    def relevance(self) -> float:
+        """Beyond this distance from this robot a neighbour's last broadcast cannot matter to the supervisor or
+        to the safety layer (both robots at top speed over the lookahead and the data's age cannot bring it
+        within the unsafe distance and its release margin); those neighbours are not even predicted."""
+        if self.neighbour_radius >= 0.0:
+            return self.neighbour_radius
+        v = self.limits.v_max
+        if v == math.inf:
+            return math.inf
+        sup = self.supervisor
+        horizon = sup.lookahead + self.max_age + 2.0 * self.dt
+        return sup.body.unsafe_distance + sup.release_margin + self.safety.margin + 2.0 * v * horizon
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,8 +100,8 @@ class AgentState:
     """This robot's last command: where the rate limits of its motors start."""
     heard: tuple[Broadcast, ...] = ()
     """The newest broadcast heard from each neighbour, kept across ticks so a lost message is bridged."""
-    relayed: tuple[Broadcast, ...] = ()
-    """The newest state of each reference candidate that neighbours relayed (their `ref`), kept the same way."""
+    references: tuple[Broadcast, ...] = ()
+    """The newest state of each reference this robot knows, heard directly or relayed, kept the same way."""
     guarded: str = ""
     """The neighbour for which the safety layer slowed this robot last tick ("" if it did not)."""
     progress: Progress = field(default_factory=Progress)
@@ -99,35 +115,49 @@ class AgentOutput:
     events: tuple[Event, ...]
 
 
-def remember(heard: tuple[Broadcast, ...], obs: Observation, max_age: float) -> tuple[Broadcast, ...]:
-    """The newest broadcast per neighbour after this observation, dropping those older than max_age."""
+def remember(
+    heard: tuple[Broadcast, ...],
+    obs: Observation,
+    max_age: float,
+    radius: float = math.inf,
+    keep: frozenset[str] = frozenset(),
+) -> tuple[Broadcast, ...]:
+    """The newest broadcast per neighbour after this observation, dropping those older than max_age and those
+    farther than `radius` from this robot (failed robots and the ids in `keep` are kept wherever they are)."""
     newest = {b.id: b for b in heard}
     for b in obs.neighbours:
         known = newest.get(b.id)
         if b.id != obs.id and (known is None or b.tick > known.tick):
             newest[b.id] = b
-    return tuple(b for b in newest.values() if obs.t - b.t <= max_age)
+    x, y, t = obs.x, obs.y, obs.t
+    return tuple(
+        b
+        for b in newest.values()
+        if t - b.t <= max_age and (b.mode == "failed" or b.id in keep or math.hypot(b.x - x, b.y - y) <= radius)
+    )
 
 
-def remember_relayed(relayed: tuple[Broadcast, ...], obs: Observation, max_age: float) -> tuple[Broadcast, ...]:
-    """The newest relayed reference state per robot after this observation; a relayed state ages like a direct
-    broadcast (its age is now minus the reference's own time), so it counts against max_age the same way."""
-    newest = {b.id: b for b in relayed}
+def remember_references(known: tuple[Broadcast, ...], obs: Observation, max_age: float) -> tuple[Broadcast, ...]:
+    """The newest state per reference this robot knows: a leading robot's own broadcast, or a neighbour's relay
+    of it. A relayed state ages like a direct broadcast (its age is now minus the reference's own time), so it
+    counts against max_age the same way. A newer direct broadcast of a known reference that no longer leads
+    (it failed, or handed over) replaces its state, so that an older relay cannot bring the lead back."""
+    newest = {b.id: b for b in known}
     for b in obs.neighbours:
-        ref = b.ref
-        if ref is None or ref.id == obs.id:
-            continue
-        known = newest.get(ref.id)
-        if known is None or ref.t > known.t:
-            newest[ref.id] = ref
+        for ref in (b, b.ref):
+            if ref is None or ref.id == obs.id or not (ref.lead or ref.id in newest):
+                continue
+            have = newest.get(ref.id)
+            if have is None or ref.t > have.t:
+                newest[ref.id] = ref
     return tuple(b for b in newest.values() if obs.t - b.t <= max_age)
 
 
-def choose_reference(heard: tuple[Broadcast, ...], relayed: tuple[Broadcast, ...], priority: int) -> Broadcast | None:
+def choose_reference(references: tuple[Broadcast, ...], priority: int) -> Broadcast | None:
     """The newest known state of the reference of highest priority above `priority`, heard directly or relayed:
     only a robot that says it leads is a reference (a follower in range is not, whatever its priority)."""
     best: Broadcast | None = None
-    for b in (*heard, *relayed):
+    for b in references:
         if not b.lead or b.priority >= priority:
             continue
         if best is None or b.priority < best.priority or (b.priority == best.priority and b.t > best.t):
@@ -265,11 +295,12 @@ def _stuck_event(cfg: AgentConfig, t: float, progress: Progress, distance: float
 def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOutput:
     """One control tick of one robot, using only its observation."""
     pose = obs.pose
-    heard = remember(state.heard, obs, cfg.max_age)
-    relayed = remember_relayed(state.relayed, obs, cfg.max_age)
+    held = frozenset((*state.supervisor.conflicts, state.supervisor.rear_id))
+    heard = remember(state.heard, obs, cfg.max_age, cfg.relevance, held)
+    references = remember_references(state.references, obs, cfg.max_age)
     peers = peers_now(heard, obs.t)
     events: list[Event] = []
-    known_reference = choose_reference(heard, relayed, cfg.priority)
+    known_reference = choose_reference(references, cfg.priority)
     reference = predict(known_reference, obs.t) if known_reference is not None else None
     sup_state = state.supervisor
     theta_integral = state.theta_integral
@@ -323,7 +354,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
     if mode != state.mode:
         events.append(Event("mode", obs.t, cfg.id, f"{state.mode} -> {mode}: {reason}"))
     new_state = AgentState(
-        mode, leaders, sup_state, theta_integral, (v, omega), heard, relayed, guarded.binding, progress
+        mode, leaders, sup_state, theta_integral, (v, omega), heard, references, guarded.binding, progress
     )
     command = Command(cfg.id, obs.tick, v, omega, mode)
     # Relay what this robot knows of its reference (without that state's own relay: one level deep).

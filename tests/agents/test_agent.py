@@ -120,6 +120,20 @@ def test_a_relayed_reference_ages_against_max_age_like_a_direct_broadcast() -> N
     assert out.command.mode == "hold" and (out.command.v, out.command.omega) == (0.0, 0.0)
 
 
+def test_a_reference_heard_failing_stops_being_the_reference_at_once_whatever_older_relays_say() -> None:
+    sc = scenario("column")
+    cfg = sc.agent_config("F1")
+    r = sc.robot("R")
+    lead = Broadcast("R", 0, 0.0, *r.pose, *r.velocity, 0, "lead", lead=True)
+    state = agent_step(cfg, AgentState(), Observation("F1", 1, 0.01, *sc.robot("F1").pose, (lead,))).state
+    assert [b.id for b in state.references] == ["R"]
+    failed = Broadcast("R", 2, 0.02, *r.pose, 0.0, 0.0, 0, "failed")
+    # F2 still relays R's state from before the failure; F1's direct news of the failure is newer.
+    f2 = Broadcast("F2", 2, 0.02, 50.0, -15.0, 0.0, 2.5, 0.0, 2, "vr", ref=lead)
+    out = agent_step(cfg, state, Observation("F1", 3, 0.03, *sc.robot("F1").pose, (failed, f2)))
+    assert out.command.mode == "lead"
+
+
 def test_only_a_robot_that_says_it_leads_is_a_reference() -> None:
     sc = scenario("column")
     f1 = Broadcast("F1", 0, 0.0, 70.0, -10.0, 0.0, 2.5, 0.0, 1, "vr")

@@ -25,9 +25,10 @@ from typing import Any
 from formation.analysis.log import NotALogError, read_run, segment_path
 from formation.analysis.metrics import reference_of
 from formation.analysis.report import summary_from_log
+from formation.deploy.record import END_LIMIT
 from formation.deploy.scenario import Scenario
 from formation.protocol.stop import PARENT_ENV, STOP
-from formation.protocol.transport import LOOPBACK_ANY_PORT, ZenohOptions, free_port, open_session
+from formation.protocol.transport import ZenohOptions, free_port, open_session
 from formation.world.faults import Fault
 
 WORLD_LOSS_GRACE = 5.0
@@ -85,11 +86,12 @@ class Launch:
         )
 
     def start(self) -> str:
-        """Start the recorder, the world and every robot; returns the world's endpoint."""
+        """Start the router, the recorder, the world and every robot; returns the router's endpoint."""
         self.endpoint = self.listen or f"tcp/127.0.0.1:{free_port()}"
+        self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet])
         self._spawn_recorder(self.out)
         channel = [spec for spec, f in zip(self.fault_specs, self._fault_plan(), strict=True) if f.is_channel]
-        world = ["world", "--clock", self.clock, "--listen", self.endpoint, "--await", "recorder"]
+        world = ["world", "--clock", self.clock, *self._client, "--await", "recorder"]
         self._spawn("world", [*world, *self._scenario_args(controller=False, faults=channel)])
         for rid in self.scenario.ids:
             self._spawn_agent(rid)
@@ -99,12 +101,17 @@ class Launch:
         """The faults given by --fault: the last ones of the scenario's plan."""
         return self.scenario.faults[len(self.scenario.faults) - len(self.fault_specs) :]
 
+    @property
+    def _client(self) -> list[str]:
+        """Every process but the router is a client of it: a star, whoever of them is lost."""
+        return ["--mode", "client", "--connect", self.endpoint]
+
     def _spawn_recorder(self, out: Path) -> None:
-        recorder = ["record", "--out", str(out), "--clock", self.clock, "--connect", self.endpoint]
+        recorder = ["record", "--out", str(out), "--clock", self.clock, *self._client]
         self._spawn("recorder", [*recorder, *self._scenario_args(controller=True, faults=self.fault_specs)])
 
     def _spawn_agent(self, rid: str) -> None:
-        agent = ["agent", "--id", rid, "--connect", self.endpoint, "--await", "recorder"]
+        agent = ["agent", "--id", rid, *self._client, "--await", "recorder"]
         self._spawn(rid, [*agent, *self._scenario_args(controller=True, faults=())])
 
     def failed_children(self) -> list[str]:
@@ -197,20 +204,22 @@ class Launch:
         """
         world = self.children.get("world")
         ended = world is not None and world.returncode == 0
-        self._end([p for name, p in self.children.items() if name != "recorder"], ended)
+        self._end([p for name, p in self.children.items() if name not in ("recorder", "router")], ended, END_WAIT)
         if "recorder" in self.children:
-            self._end([self.children["recorder"]], ended)
+            # The recorder listens on after the end for what is still in flight (at most END_LIMIT).
+            self._end([self.children["recorder"]], ended, END_LIMIT + END_WAIT)
+        router = self.children.get("router")
+        if router is not None:
+            # The router carries everything to the end; it has no end of its own, so it is always stopped.
+            self.stopped.add(router)
+            self._end([router], False, 0.0)
 
-    def _end(self, procs: list[subprocess.Popen[bytes]], ended: bool) -> None:
+    def _end(self, procs: list[subprocess.Popen[bytes]], ended: bool, patience: float) -> None:
         for p in procs:
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGCONT)  # a frozen child cannot act on SIGTERM
-        for sig, patience in (
-            (None, END_WAIT if ended else 0.0),
-            (signal.SIGTERM, TERM_WAIT),
-            (signal.SIGKILL, TERM_WAIT),
-        ):
+        for sig, wait in ((None, patience if ended else 0.0), (signal.SIGTERM, TERM_WAIT), (signal.SIGKILL, TERM_WAIT)):
             running = [p for p in procs if p.poll() is None]
             if not running:
                 return
@@ -219,7 +228,7 @@ class Launch:
                     (self.hung if ended and not STOP else self.stopped).add(p)
                     with contextlib.suppress(ProcessLookupError):
                         p.send_signal(sig)
-            deadline = time.monotonic() + patience
+            deadline = time.monotonic() + wait
             while time.monotonic() < deadline and any(p.poll() is None for p in running):
                 if STOP and sig is None:
                     break  # interrupted while waiting for a normal end: stop them now
@@ -249,7 +258,7 @@ class Monitor(threading.Thread):
         from formation.protocol.messages import Event
         from formation.protocol.wire import decode_truth, encode_event, encode_stamp
 
-        options = ZenohOptions(connect=(self.endpoint,), listen=(LOOPBACK_ANY_PORT,), fleet=self.fleet)
+        options = ZenohOptions("client", connect=(self.endpoint,), fleet=self.fleet)
         keys = options.keys
         priorities = self.scenario.priorities
         total = self.scenario.run.ticks * self.scenario.run.dt

@@ -32,8 +32,12 @@ from formation.protocol.transport import (
 from formation.protocol.wire import decode_stamp
 
 IDLE_SLEEP = 0.001
-END_GRACE = 0.5
-"""Seconds the recorder keeps listening after the world's end event, for samples still in flight."""
+FIFO = 1 << 14
+"""Samples the recorder's subscriber holds before the transport waits for it."""
+END_GRACE = 1.0
+"""After the world's end event, the recorder stops once nothing has arrived for this many seconds (samples
+still in flight: the robots' last ones), or after END_LIMIT seconds at most."""
+END_LIMIT = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,36 +55,43 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
     keys = options.keys
     roster: dict[str, Any] = {}
     end_key = keys.event("end")
-    with LogWriter(config.out) as writer:
+    # The file is finished before the session is closed: closing can take seconds on a loaded machine, and a
+    # launcher that is stopping sends SIGKILL after TERM_WAIT.
+    with (
+        open_session(options.config(listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])) as session,
+        LogWriter(config.out) as writer,
+    ):
         if config.scenario_text is not None:
             writer.attach(SCENARIO_ATTACHMENT, config.scenario_text)
         writer.metadata(RUN_METADATA, config.run)
         tap = ViewerTap(writer, config.body) if config.body is not None else None
         try:
-            with open_session(options.config(listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])) as session:
-                # A FIFO drained by this thread: no Python callback (and no GIL hand-off) per sample.
-                sub = session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(1 << 18))
-                info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
-                token = session.liveliness().declare_token(keys.service("recorder"))
-                ending_at = None
-                while not STOP:
-                    sample = sub.try_recv()
-                    if sample is None:
-                        writer.maybe_flush()
-                        if ending_at is not None and time.monotonic() > ending_at:
-                            break
-                        time.sleep(IDLE_SLEEP)
-                        continue
-                    key = _write(writer, sample, tap)
-                    if key == keys.roster:
-                        roster = _roster(sample.payload.to_bytes()) or roster
-                    elif key == end_key and ending_at is None:
-                        ending_at = time.monotonic() + END_GRACE
-                token.undeclare()
-                info.undeclare()
-                while (sample := sub.try_recv()) is not None:  # what arrived before we stopped listening
-                    _write(writer, sample, tap)
-                sub.undeclare()
+            # A FIFO drained by this thread: no Python callback (and no GIL hand-off) per sample. Bounded: a
+            # recorder that falls behind holds the publishers back (they block) instead of filling memory.
+            sub = session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(FIFO))
+            info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
+            token = session.liveliness().declare_token(keys.service("recorder"))
+            ending_at = last_heard = None
+            while not STOP:
+                sample = sub.try_recv()
+                if sample is None:
+                    writer.maybe_flush()
+                    now = time.monotonic()
+                    if ending_at is not None and (now > ending_at or now - (last_heard or now) > END_GRACE):
+                        break
+                    time.sleep(IDLE_SLEEP)
+                    continue
+                key = _write(writer, sample, tap)
+                last_heard = time.monotonic()
+                if key == keys.roster:
+                    roster = _roster(sample.payload.to_bytes()) or roster
+                elif key == end_key and ending_at is None:
+                    ending_at = last_heard + END_LIMIT
+            token.undeclare()
+            info.undeclare()
+            while (sample := sub.try_recv()) is not None:  # what arrived before we stopped listening
+                _write(writer, sample, tap)
+            sub.undeclare()
         finally:
             writer.metadata(PROCESS_METADATA, {name: json.dumps(entry) for name, entry in roster.items()})
     return 0

@@ -1,7 +1,7 @@
 """Zenoh plumbing shared by every process: flags, session config, presence, process info.
 
-Sessions are peer mode with multicast scouting off; the world listens on an explicit loopback endpoint
-and the others connect to it (gossip then links peers directly). No router binary is needed.
+Multicast scouting is always off. `formation run` starts a router (`formation router`, a zenoh session in
+router mode: no zenohd binary) on an explicit loopback endpoint, and every other process is its client.
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ import posixpath
 import socket
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,8 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 SERVICES = ("recorder",)
+CLIENT_CONNECT_TIMEOUT = 30.0
+"""Seconds a client keeps trying to reach the process it connects to (the world, a router) when it starts."""
 """Processes other than robots and the world that a process may wait for (`--await`)."""
 
 
@@ -87,8 +90,11 @@ class ZenohOptions:
             ("mode", json.dumps(self.mode)),
             ("scouting/multicast/enabled", "false"),
             ("connect/endpoints", json.dumps(list(self.connect or connect))),
-            ("listen/endpoints", json.dumps(list(self.listen or listen))),
+            ("listen/endpoints", json.dumps(list(self.listen or listen) if self.mode != "client" else [])),
         ]
+        if self.mode == "client":
+            # A client's open() fails at once when nothing listens yet; processes start in any order.
+            entries.append(("connect/timeout_ms", str(round(CLIENT_CONNECT_TIMEOUT * 1000))))
         for item in self.entries:
             key, sep, value = item.partition(":")
             if not sep or not key:
@@ -102,13 +108,23 @@ class ZenohOptions:
         return cfg
 
 
-def open_session(cfg: Any) -> Any:
-    """A zenoh session (a context manager); a failure to open it is a TransportError naming the cause."""
+@contextmanager
+def open_session(cfg: Any) -> Iterator[Any]:
+    """A zenoh session, closed on the way out; a failure to open it is a TransportError naming the cause.
+
+    Closing waits for the session's links to wind down; if that times out (peers already gone, a busy
+    machine), the process is ending anyway and the timeout is not an error of the run.
+    """
     try:
-        return zenoh.open(cfg)
+        session = zenoh.open(cfg)
     except Exception as exc:  # zenoh raises its own ZError for every kind of failure
         endpoints = cfg.get_json("connect/endpoints")
         raise TransportError(f"cannot open a zenoh session (connect {endpoints}): {exc}") from None
+    try:
+        yield session
+    finally:
+        with suppress(Exception):  # ZError "close operation timed out"
+            session.close()
 
 
 def free_port() -> int:
@@ -189,6 +205,24 @@ def await_tokens(session: Any, wanted: set[str], timeout: float, what: str) -> N
                 seen.discard(str(sample.key_expr))
     finally:
         sub.undeclare()
+
+
+def await_departure(session: Any, keys: Iterable[str], timeout: float) -> bool:
+    """Wait until no liveliness token is left on `keys` (the processes left); False if some stayed `timeout` s."""
+    wanted = set(keys)
+    deadline = time.monotonic() + timeout
+    while wanted:
+        present = set()
+        for reply in session.liveliness().get(f"{posixpath.commonpath(list(wanted))}/**", timeout=0.5):
+            if reply.ok is not None:
+                present.add(str(reply.ok.key_expr))
+        wanted &= present
+        if not wanted:
+            break
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
 
 
 def report(message: str) -> None:

@@ -7,13 +7,15 @@ next tick's observations are out, off its critical path.
 
 - lockstep: tick k is integrated once every live robot's command and broadcast for k have arrived.
   The run is then the in-process simulation, message for message.
-- realtime: ticks follow the wall clock; each robot's newest command is held, for at most COMMAND_HOLD,
-  then the robot is stopped. A robot-tick without that tick's command is a missed tick; a command that
-  arrives after its tick is counted as late.
+- realtime: ticks follow the wall clock (`Pacer`: one tick per deadline, an overrun when the world itself
+  starts a tick late, and no burst to catch up); each robot's newest command is held, for at most
+  COMMAND_HOLD, then the robot is stopped. A robot-tick without that tick's command is a missed tick; a
+  command that arrives after its tick is counted as late.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -29,6 +31,7 @@ from formation.protocol.transport import (
     DEFAULT_ENDPOINT,
     ProcessInfo,
     ZenohOptions,
+    await_departure,
     await_tokens,
     collect_info,
     open_session,
@@ -43,7 +46,7 @@ from formation.protocol.wire import (
     encode_stamp,
     encode_truth,
 )
-from formation.world.model import LinkStats, WorldConfig, begin_tick, finish_tick
+from formation.world.model import LinkStats, Pacer, WorldConfig, begin_tick, finish_tick
 
 COMMAND_HOLD = 0.1
 """Seconds of simulated time a robot's last command is held (realtime) before the world stops it."""
@@ -53,6 +56,12 @@ STALL = 0.5
 """A gap this long between two turns of the watcher means the world process itself was stopped."""
 LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
+TICK = b"tick"
+"""The payload of the wake-up that says a realtime deadline has come."""
+BLOCKING: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+"""How the world publishes: nothing it says is dropped under load, and nothing waits for a batch."""
+END_FLUSH = 3.0
+"""Seconds the world waits, after its end notices, for the robots to leave (bounded: one may be frozen)."""
 TIMING_EVERY = 100
 """Ticks per `world/timing` sample: the world's own measure of each robot's observation -> command latency."""
 
@@ -88,10 +97,11 @@ class World:
         self.fresh: dict[str, Broadcast] = {}
         self.stats = LinkStats(clock)
         self.published_at = 0.0
+        self.started_late = False
+        self.pacer: Pacer | None = None
         self.timing: list[tuple[int, str, float]] = []
-        blocking: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-        self.obs_pubs = {rid: session.declare_publisher(keys.obs(rid), **blocking) for rid in self.ids}
-        self.truth_pub = session.declare_publisher(keys.truth, **blocking)
+        self.obs_pubs = {rid: session.declare_publisher(keys.obs(rid), **BLOCKING) for rid in self.ids}
+        self.truth_pub = session.declare_publisher(keys.truth, **BLOCKING)
 
     @property
     def tick(self) -> int:
@@ -209,6 +219,7 @@ class World:
                 continue
             if cmd.tick != k:
                 self.stats.missed_ticks += 1
+                self.stats.missed_on_time += not self.started_late
             if k - cmd.tick > self.hold_ticks:
                 # Like a motor controller's command watchdog: a stale command is not driven on blindly.
                 applied.append((0.0, 0.0))
@@ -238,22 +249,28 @@ class World:
         ticks, robots, latencies = zip(*self.timing, strict=True)
         doc = {"tick": list(ticks), "robot": list(robots), "latency": list(latencies)}
         stamp = encode_stamp(self.state.time(self.params.dt))
-        self.session.put(self.keys.timing, encode_map("timing", doc), attachment=stamp)
+        self.put(self.keys.timing, encode_map("timing", doc), stamp)
         self.timing = []
 
     def publish_event(self, e: Event) -> None:
-        self.session.put(self.keys.event(e.kind, e.robot), encode_event(e), attachment=encode_stamp(e.t))
+        self.put(self.keys.event(e.kind, e.robot), encode_event(e), encode_stamp(e.t))
+
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Everything else the world says goes the same way as ground truth (blocking, express), so that it
+        arrives in the order it was said: the end notice after the last tick's samples."""
+        self.session.put(key, payload, attachment=attachment, **BLOCKING)
 
 
 class _Watcher(threading.Thread):
     """Polls robot liveliness and, in realtime, the wall clock; wakes the world's inbox with a local sample.
 
     Polling (every 5 ms) instead of a blocking recv: a zenoh receiver cannot be closed under a blocked reader.
+    In realtime it sleeps to the pacer's next deadline and wakes the world once for it.
     """
 
-    def __init__(self, session: Any, keys: FleetKeys, period: float | None) -> None:
+    def __init__(self, session: Any, keys: FleetKeys, pacer: Pacer | None) -> None:
         super().__init__(name="world-watcher", daemon=True)
-        self.period = period
+        self.pacer = pacer
         self.alive = session.liveliness().declare_subscriber(
             f"{keys.prefix}/alive/*", history=True, handler=zenoh.handlers.FifoChannel(1024)
         )
@@ -265,13 +282,12 @@ class _Watcher(threading.Thread):
         )
         self.recorder_up = True
         self.stopping = threading.Event()
-        self.start_time = 0.0
         self.last_wake = 0.0
         self.lost: list[str] = []
 
     def run(self) -> None:
-        next_tick = 1
         last = time.perf_counter()
+        woken_for = -1.0
         while not self.stopping.is_set():
             woke = False
             now = time.perf_counter()
@@ -288,15 +304,15 @@ class _Watcher(threading.Thread):
                 woke = True
             if time.perf_counter() - self.last_wake > WAKE_PERIOD:
                 woke = True
-            if self.period is not None and self.start_time:
-                due = self.start_time + next_tick * self.period
-                if time.perf_counter() >= due:
-                    self.wake.put(next_tick.to_bytes(8, "little"))
-                    next_tick += 1
+            wait = 0.005
+            if self.pacer is not None:
+                due = self.pacer.due
+                now = time.perf_counter()
+                if now >= due and due != woken_for:
+                    woken_for = due
+                    self.wake.put(TICK)
                     continue
-                wait = min(0.005, due - time.perf_counter())
-            else:
-                wait = 0.005
+                wait = min(wait, due - now) if due != woken_for else wait
             if woke:
                 self.last_wake = time.perf_counter()
                 self.wake.put(b"")
@@ -305,7 +321,8 @@ class _Watcher(threading.Thread):
 
     def close(self) -> None:
         self.stopping.set()
-        self.join(2.0)
+        if self.is_alive():
+            self.join(2.0)
         self.alive.undeclare()
         self.recorder.undeclare()
         self.wake.undeclare()
@@ -319,21 +336,25 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
         info = serve_info(session, keys, ProcessInfo.here("world", "world"))
         token = session.liveliness().declare_token(keys.service("world"))
         world = World(config, session, keys, options.clock, options.command_timeout)
-        watcher = _Watcher(session, keys, config.params.dt if options.clock == "realtime" else None)
+        if options.clock == "realtime":
+            world.pacer = Pacer(config.params.dt, math.inf)
+        watcher = _Watcher(session, keys, world.pacer)
         try:
             wanted = {keys.alive(rid) for rid in ids} | {keys.service(s) for s in options.await_services}
             await_tokens(session, wanted, options.start_timeout, "world")
             roster = collect_info(session, keys)
-            session.put(keys.roster, encode_map("roster", {"processes": roster}))
+            world.put(keys.roster, encode_map("roster", {"processes": roster}))
             watcher.start()
             with STOP.interruptible():
                 _loop(world, inbox, watcher, config.ticks, options.clock, "recorder" in options.await_services)
             world.publish_timing()
-            session.put(keys.stats, encode_map("stats", world.stats.as_map()))
+            world.put(keys.stats, encode_map("stats", world.stats.as_map()))
             world.publish_event(Event("end", world.state.time(config.params.dt), "", f"{world.stats.ticks} ticks"))
             end = encode_map("end", {"tick": world.tick})
             for rid in ids:
-                session.put(keys.end(rid), end)
+                world.put(keys.end(rid), end)
+            # Through a router, a sample put just before close() can be lost: a robot leaving proves its end arrived.
+            await_departure(session, [keys.alive(rid) for rid in ids], END_FLUSH)
         except Interrupted:
             pass
         finally:
@@ -345,9 +366,11 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
 
 def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, recorded: bool) -> None:
     started = world.run_started = world.last_check = time.perf_counter()
-    watcher.start_time = started
     lockstep = clock == "lockstep"
+    pacer = world.pacer
     world.begin_tick()
+    if pacer is not None:
+        pacer.due = started + pacer.period
     while world.tick < ticks:
         sample = inbox.recv()
         key = str(sample.key_expr)
@@ -355,18 +378,21 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, r
             while watcher.lost:
                 world.fail(watcher.lost.pop(0), "liveliness lost")
             world.check_timeouts()
-            if not lockstep and len(sample.payload) == 8:
-                _advance(world, ticks)
+            if pacer is not None and sample.payload.to_bytes() == TICK and time.perf_counter() >= pacer.due:
+                late = pacer.start(time.perf_counter())
+                _advance(world, ticks, late)
         else:
             world.accept(key, sample.payload.to_bytes())
         # Lockstep also waits for the recorder, when there is one, so that its restart loses nothing.
         if lockstep and world.ready() and (watcher.recorder_up or not recorded):
-            _advance(world, ticks)
+            _advance(world, ticks, False)
     world.stats.wall_time = time.perf_counter() - started
+    world.stats.overruns = pacer.overruns if pacer is not None else 0
 
 
-def _advance(world: World, ticks: int) -> None:
+def _advance(world: World, ticks: int, late: bool) -> None:
     truth, events = world.end_tick()
+    world.started_late = late
     if world.tick < ticks:
         world.begin_tick()
     world.publish_truth(truth, events)

@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,7 +19,8 @@ from mcap.reader import make_reader
 from formation.analysis.log import NotALogError, read_run
 from formation.deploy.launch import WORLD_LOSS_GRACE
 from formation.deploy.scenario import bundled
-from formation.protocol.transport import free_port
+from formation.protocol.errors import TransportError
+from formation.protocol.transport import ZenohOptions, free_port, open_session
 from tests.conftest import Cli, Fleet
 
 pytestmark = pytest.mark.process
@@ -43,7 +45,15 @@ def wait_for_truth(path: Path, count: int, timeout: float = 120.0) -> None:
 
 def role_pids(fleet: Fleet, role: str) -> list[int]:
     """The fleet's processes whose command line names this subcommand (world, record, agent)."""
-    return [pid for pid in fleet.pids() if role.encode() in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")]
+    found = []
+    for pid in fleet.pids():
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:  # it ended since fleet.pids() saw it
+            continue
+        if role.encode() in argv:
+            found.append(pid)
+    return found
 
 
 def test_lockstep_run_is_the_simulation_summary_and_truth_byte_for_byte(fleet: Fleet, cli: Cli, tmp_path: Path) -> None:
@@ -71,7 +81,7 @@ def test_sigint_mid_run_stops_every_process_and_finishes_the_log(fleet: Fleet, t
     log_path = tmp_path / "run.mcap"
     run = fleet.cli("run", COLUMN, "--quiet", "--out", str(log_path), "--fleet", fleet.name)
     wait_for_truth(log_path, 200)
-    assert len(fleet.pids()) >= 6  # launcher, recorder, world and three robots
+    assert len(fleet.pids()) >= 7  # launcher, router, recorder, world and three robots
     run.send_signal(signal.SIGINT)
     _, err = run.communicate(timeout=60)
     assert run.returncode == 130, err
@@ -90,30 +100,63 @@ def _wait_until(condition, timeout: float = 60.0) -> None:  # type: ignore[no-un
         time.sleep(0.01)
 
 
-@pytest.mark.parametrize(
-    ("phase", "sig"), [("start-up", signal.SIGTERM), ("start-up", signal.SIGINT), ("shutdown", signal.SIGINT)]
-)
-def test_a_signal_at_start_up_or_shutdown_exits_130_without_a_traceback(
+@pytest.mark.parametrize(("phase", "sig"), [("start-up", signal.SIGTERM), ("start-up", signal.SIGINT)])
+def test_a_signal_at_start_up_exits_130_without_a_traceback(
     fleet: Fleet, tmp_path: Path, phase: str, sig: signal.Signals
 ) -> None:
     log_path = tmp_path / "run.mcap"
     run = fleet.cli("run", COLUMN, "--quiet", "--set", "run.duration=2", "--out", str(log_path), "--fleet", fleet.name)
-    if phase == "start-up":
-        _wait_until(lambda: role_pids(fleet, "record"))  # the launcher is spawning its children
-    else:
-        (recorder,) = _wait_for(lambda: role_pids(fleet, "record"))
-        _wait_until(lambda: role_pids(fleet, "world"))
-        _wait_until(lambda: not role_pids(fleet, "world"))  # the run is over
-        # A recorder that does not exit holds the launcher in its shutdown (it waits up to END_WAIT for it).
-        os.kill(recorder, signal.SIGSTOP)
-        time.sleep(0.5)
+    _wait_until(lambda: role_pids(fleet, "record"))  # the launcher is spawning its children
     run.send_signal(sig)
     _, err = run.communicate(timeout=60)
     assert run.returncode == 130, err
     assert "Traceback" not in err and f"interrupted by {sig.name}" in err
     assert fleet.pids() == []
-    if phase == "shutdown":
-        assert read_run(log_path).complete  # continued and asked to finish, the recorder finished its file
+
+
+def test_a_signal_while_the_launcher_waits_for_a_hung_recorder_exits_130_and_the_file_is_finished(
+    fleet: Fleet, tmp_path: Path
+) -> None:
+    log_path, endpoint = tmp_path / "run.mcap", f"tcp/127.0.0.1:{free_port()}"
+    run = fleet.cli(
+        "run", COLUMN, "--quiet", "--set", "run.duration=20", "--out", str(log_path), "--fleet", fleet.name,
+        "--listen", endpoint,
+    )  # fmt: skip
+    (recorder,) = _wait_for(lambda: role_pids(fleet, "record"))
+    ended = threading.Event()
+
+    def freeze(_sample: object) -> None:
+        # The recorder listens for END_GRACE after the world's end: frozen now, it never exits by itself.
+        os.kill(recorder, signal.SIGSTOP)
+        ended.set()
+
+    options = ZenohOptions(mode="client", connect=(endpoint,), fleet=fleet.name)
+    with connected_session(options) as session:
+        session.declare_subscriber(options.keys.event("end"), freeze)
+        assert ended.wait(120), "the world never announced the end of the run"
+    _wait_until(lambda: not role_pids(fleet, "world"))
+    time.sleep(0.5)  # the launcher is now waiting for the recorder
+    run.send_signal(signal.SIGINT)
+    _, err = run.communicate(timeout=60)
+    assert run.returncode == 130, err
+    assert "Traceback" not in err and "interrupted by SIGINT" in err
+    assert fleet.pids() == []
+    assert read_run(log_path).complete  # continued and asked to finish, the recorder finished its file
+
+
+@contextlib.contextmanager
+def connected_session(options: ZenohOptions):  # type: ignore[no-untyped-def]
+    """A client session of the launcher's router, retried until the router listens."""
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            with open_session(options.config()) as session:
+                yield session
+                return
+        except TransportError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
 
 
 def _wait_for(found, timeout: float = 60.0):  # type: ignore[no-untyped-def]
@@ -130,7 +173,7 @@ def test_the_children_die_with_the_launcher_even_after_sigkill(fleet: Fleet, tmp
     log_path = tmp_path / "run.mcap"
     run = fleet.cli("run", COLUMN, "--quiet", "--out", str(log_path), "--fleet", fleet.name)
     wait_for_truth(log_path, 100)
-    assert len(fleet.pids()) == 6
+    assert len(fleet.pids()) == 7  # launcher, router, recorder, world and three robots
     run.kill()
     run.communicate(timeout=30)
     _wait_until(lambda: fleet.pids() == [], timeout=30)
@@ -314,6 +357,8 @@ def test_the_children_import_their_dependencies_neither_from_the_cwd_nor_from_py
         (["world", "--scenario", COLUMN, "--fault", "crash robot=F1"], 2, "crash is a process fault"),
         (["simulate", COLUMN, "--fault", "freeze robot=F1 for=1"], 2, "freeze is a process fault"),
         (["analyze", COLUMN], 2, "not an MCAP file"),
+        (["sweep", COLUMN, "--trials", "0"], 2, "--trials: N: must be at least 1"),
+        (["sweep", COLUMN, "--vary", "loss.p=0", "--vary", "loss.p=1", "--vary", "loss.p=2"], 2, "at most two"),
         (["analyze", "nothing.mcap"], 2, "nothing.mcap: no such file"),
         (["simulate", COLUMN, "--out", "/dev/null/x/run.mcap"], 1, "cannot write"),
         (["simulate", COLUMN, "--out", "/proc/formation.mcap"], 1, "cannot write"),
@@ -333,3 +378,20 @@ def test_a_client_that_reaches_no_router_is_a_transport_failure(cli: Cli) -> Non
     done = cli("agent", "--id", "F1", "--scenario", COLUMN, "--mode", "client", "--connect", closed, timeout=60)
     assert done.returncode == 1, done.stderr
     assert done.stderr.count("\n") == 1 and "cannot open a zenoh session" in done.stderr
+
+
+def test_thirty_robot_processes_in_lockstep_are_the_simulation_byte_for_byte(
+    fleet: Fleet, cli: Cli, tmp_path: Path
+) -> None:
+    run_log, sim_log = tmp_path / "run.mcap", tmp_path / "sim.mcap"
+    short = ("--set", "run.duration=15")
+    run = fleet.cli("run", "wedge30", *short, "--json", "--quiet", "--out", str(run_log), "--fleet", fleet.name)
+    sim = cli("simulate", "wedge30", *short, "--json", "--out", str(sim_log))
+    assert sim.returncode == 0, sim.stderr
+    out, err = run.communicate(timeout=600)
+    assert run.returncode == 0, err
+    ran, simulated = json.loads(out), json.loads(sim.stdout)
+    del ran["wall_time"], simulated["wall_time"]
+    assert ran == simulated and len(ran["robots"]) == 30
+    assert truth_payloads(run_log) == truth_payloads(sim_log)
+    assert fleet.pids() == []

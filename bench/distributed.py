@@ -1,0 +1,118 @@
+"""A whole fleet as OS processes: `formation run` of a scenario, its rate, and each process's peak memory.
+
+    python bench/distributed.py [SCENARIO] [--clock lockstep|realtime] [--duration S] [--set KEY=VALUE ...]
+
+Runs `formation run` (one process per robot, a world, a recorder and a router) and, while it runs, reads every one
+of its processes' peak resident set size (VmHWM in /proc/<pid>/status, the kernel's own high-water mark).
+Prints the run's summary figures, the end-to-end and world-loop wall times, and the peak RSS of the robot
+processes (median and worst), of the world and of the recorder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+
+def peak_rss(pid: int) -> int | None:
+    """VmHWM of a process in kB (None once it has gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def fleet_processes(fleet: str) -> dict[int, str]:
+    """pid -> role (agent id, world, record) of the processes whose command line carries the fleet's name."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            argv = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if fleet.encode() not in argv or b"formation.deploy.cli" not in argv:
+            continue
+        words = [a.decode(errors="replace") for a in argv]
+        role = next((w for w in ("agent", "world", "record", "router", "run") if w in words), "?")
+        if role == "agent":
+            role = "agent " + words[words.index("--id") + 1]
+        found[int(entry)] = role
+    return found
+
+
+class Sampler(threading.Thread):
+    def __init__(self, fleet: str) -> None:
+        super().__init__(daemon=True)
+        self.fleet = fleet
+        self.peaks: dict[str, int] = {}
+        self.stopping = threading.Event()
+
+    def run(self) -> None:
+        while not self.stopping.wait(0.5):
+            for pid, role in fleet_processes(self.fleet).items():
+                kb = peak_rss(pid)
+                if kb is not None:
+                    self.peaks[role] = max(self.peaks.get(role, 0), kb)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scenario", nargs="?", default="grid100")
+    parser.add_argument("--clock", default="lockstep", choices=("lockstep", "realtime"))
+    parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    parser.add_argument("--set", action="append", default=[], help="scenario override")
+    args = parser.parse_args()
+    fleet = f"bench{os.getpid()}"
+    sets = [a for item in args.set for a in ("--set", item)]
+    if args.duration is not None:
+        sets += ["--set", f"run.duration={args.duration}"]
+    sampler = Sampler(fleet)
+    sampler.start()
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        done = subprocess.run(
+            [sys.executable, "-m", "formation.deploy.cli", "run", args.scenario, "--clock", args.clock, "--json",
+             "--quiet", "--out", f"{tmp}/run.mcap", "--fleet", fleet, *sets],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        total = time.perf_counter() - started
+    sampler.stopping.set()
+    sampler.join()
+    if done.returncode != 0:
+        print(done.stderr, file=sys.stderr)
+        return done.returncode
+    doc = json.loads(done.stdout)
+    robots = [kb for role, kb in sampler.peaks.items() if role.startswith("agent")]
+    print(f"formation run {args.scenario} --clock {args.clock}: {len(doc['robots'])} robots, {doc['ticks']} ticks")
+    rate = doc["ticks"] / doc["wall_time"]
+    print(f"  end to end {total:.1f} s; world loop {doc['wall_time']:.1f} s = {rate:.1f} ticks/s")
+    print(f"  contacts {doc['contacts']}, converged {doc['converged']}, min separation {doc['min_separation']:.2f} m")
+    if "missed_ticks" in doc:
+        latency = doc["latency"]
+        print(f"  missed ticks {doc['missed_ticks']}, latency p50 {latency['p50']:.4f} s, p99 {latency['p99']:.4f} s")
+    if robots:
+        print(
+            f"  peak RSS of the {len(robots)} robot processes: median {statistics.median(robots) / 1024:.1f} MB, "
+            f"max {max(robots) / 1024:.1f} MB"
+        )
+    for role in ("world", "record", "router", "run"):
+        if role in sampler.peaks:
+            print(f"  peak RSS of {role}: {sampler.peaks[role] / 1024:.1f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -2,50 +2,37 @@
 
     python bench/random_ics.py [--trials 100] [--duration 200] [--seed 2026] [--jobs 2] [--json OUT]
 
-Each trial draws the followers' poses from its own seeded generator (SeedSequence(seed).spawn):
-x in [40, 130], y in [-40, 40], theta in [-pi, pi), redrawn until every pair starts more than 2(D + d)
-apart. The reference starts at (100, 0, 0) with u_r = (2.5, 0), as in Section 5.1.
+Trial k draws the followers' poses with deploy/generate.py's `random_starts` (the rule `formation sweep`
+uses), seeded by (seed, k): x in [40, 130], y in [-40, 40], theta in [-pi, pi), no two closer than
+2(D + d) + 1 m. The reference starts at (100, 0, 0) with u_r = (2.5, 0), as in Section 5.1.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from typing import Any
 
-import numpy as np
-
+from formation.deploy.generate import random_starts
 from formation.deploy.scenario import bundled, load_scenario
 from formation.deploy.simulate import simulate
 
-
-def draw_poses(
-    rng: np.random.Generator, count: int, fixed: list[tuple[float, float]], min_gap: float
-) -> list[list[float]]:
-    while True:
-        poses = [
-            [float(rng.uniform(40, 130)), float(rng.uniform(-40, 40)), float(rng.uniform(-math.pi, math.pi))]
-            for _ in range(count)
-        ]
-        points = fixed + [(p[0], p[1]) for p in poses]
-        if all(math.dist(a, b) > min_gap for i, a in enumerate(points) for b in points[i + 1 :]):
-            return poses
+BOX = (40.0, 130.0, -40.0, 40.0)
+"""x0, x1, y0, y1 of the followers' random start positions (the reference starts at (100, 0))."""
 
 
 def trial(args: tuple[str, int, int, float, list[str]]) -> dict[str, Any]:
     formation, index, seed, duration, extra = args
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(index + 1)[index])
     base = load_scenario(bundled(formation))
-    gap = base.body.unsafe_distance
-    poses = draw_poses(rng, len(base.followers), [tuple(base.leader.pose[:2])], gap)  # type: ignore[list-item]
+    starts = random_starts(base, seed, index, BOX)
+    poses = [list(p) for p in starts.values()]
     overrides = (
         [f"run.duration={duration}"]
-        + [f"robots.{f.id}.pose=[{p[0]!r}, {p[1]!r}, {p[2]!r}]" for f, p in zip(base.followers, poses, strict=True)]
+        + [f"robots.{rid}.pose=[{x!r}, {y!r}, {th!r}]" for rid, (x, y, th) in starts.items()]
         + extra
     )
     result = simulate(load_scenario(bundled(formation), overrides))

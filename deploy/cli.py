@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import signal
@@ -198,6 +199,18 @@ def _cmd_world(args: argparse.Namespace) -> int:
     return run_world(scenario.world_config(), options)
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    from formation.deploy.router import run_router
+    from formation.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
+
+    options = ZenohOptions.from_args(args)
+    if options.mode != "router":
+        raise ScenarioError("--mode", options.mode, "a router runs in zenoh's router mode (leave --mode out)")
+    if not options.listen:
+        options = dataclasses.replace(options, listen=(DEFAULT_ENDPOINT,))
+    return run_router(options, args.name)
+
+
 def _cmd_record(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -388,30 +401,44 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    import time
     from pathlib import Path
 
     from formation.deploy.scenario import load_scenario
-    from formation.deploy.sweep import heatmap, parse_axis, sweep
+    from formation.deploy.sweep import dask_executor, heatmap, local_executor, parse_axis, sweep
     from formation.world.faults import refuse_process_faults
 
-    axes = [parse_axis(v) for v in args.vary]
-    if not 1 <= len(axes) <= 2:
-        raise ScenarioError("--vary", "KIND.KEY", f"give one or two axes, got {len(axes)}")
+    axes = [parse_axis(v) for v in args.vary or ()]
+    if len(axes) > 2:
+        raise ScenarioError("--vary", "KIND.KEY", f"give at most two axes, got {len(axes)}")
     if args.trials < 1:
         raise ScenarioError("--trials", "N", f"must be at least 1, got {args.trials}")
+    if args.workers < 1:
+        raise ScenarioError("--workers", "N", f"must be at least 1, got {args.workers}")
     path = _scenario_path(args)
     refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
-    doc = sweep(path, axes, args.trials, args.set or ())
-    png = heatmap(doc, axes, Path(args.out))
+    executor = dask_executor(args.scheduler) if args.scheduler else local_executor(args.workers)
+    started = time.perf_counter()
+    doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor)
+    doc["wall_time"] = time.perf_counter() - started
+    png = heatmap(doc, axes, Path(args.out)) if axes else None
     if args.json:
-        print(json.dumps(_jsonable({**doc, "heatmap": str(png)})))
+        print(json.dumps(_jsonable({**doc, **({"heatmap": str(png)} if png else {})})))
         return 0
     labels = [a.label for a in axes]
-    print("".join(f"{label:>16}" for label in labels) + f"{'contact-free':>14}{'converged':>11}{'both':>7}")
+    print("".join(f"{label:>16}" for label in labels) + f"{'contact-free':>22}{'converged':>22}{'both':>22}")
     for r in doc["rows"]:
         cells = "".join(f"{r[label]:>16g}" for label in labels)
-        print(f"{cells}{100 * r['contact_free']:>13.0f}%{100 * r['converged']:>10.0f}%{100 * r['both']:>6.0f}%")
-    print(f"heatmap: {png}")
+        rates = "".join(
+            f"{100 * r[key]:>7.1f}% [{100 * r[key + '_95'][0]:4.1f}, {100 * r[key + '_95'][1]:5.1f}]"
+            for key in ("contact_free", "converged", "both")
+        )
+        print(cells + rates)
+    print(
+        f"{doc['trials']} random starts per row (seed {doc['seed']}), 95 % Wilson intervals, {doc['wall_time']:.1f} s"
+    )
+    if png:
+        print(f"heatmap: {png}")
     return 0
 
 
@@ -484,7 +511,11 @@ def build_parser() -> argparse.ArgumentParser:
         "run", "launch recorder, world and one process per robot; print the summary",
         "scenario", "clock", "controller", "summary", "edits", "faults",
     )  # fmt: skip
-    run.add_argument("--listen", metavar="ENDPOINT", help="the world's endpoint (default: a free loopback port)")
+    run.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="the router's endpoint, where outside clients connect (default: a free loopback port)",
+    )
     run.add_argument("--out", metavar="FILE.mcap", help="log file (default: runs/<timestamp>.mcap)")
     add_fleet_flag(run)
     run.add_argument("--quiet", action="store_true", help="no live progress line")
@@ -510,10 +541,15 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, metavar="FILE.toml")
     gen.set_defaults(handler=_cmd_scenario)
 
-    swp = command("sweep", "contact-free and converged rates over a grid of channel faults", "scenario", "edits")
-    swp.add_argument("--vary", action="append", required=True, metavar="KIND.KEY=V1,V2,...", help="a grid axis")
-    swp.add_argument("--trials", type=int, default=5, help="seeds per grid point (5)")
-    swp.add_argument("--out", default="sweep.png", metavar="PNG", help="heatmap file (sweep.png)")
+    swp = command(
+        "sweep", "contact-free and converged rates from random starts, over a grid of faults", "scenario", "edits"
+    )
+    swp.add_argument("--vary", action="append", metavar="KIND.KEY=V1,V2,...", help="a grid axis (at most two)")
+    swp.add_argument("--trials", type=int, default=20, help="random starts per grid point (20)")
+    swp.add_argument("--seed", type=int, default=0, help="seed of the starts and of the runs (0)")
+    swp.add_argument("--workers", type=int, default=2, help="local worker processes (2)")
+    swp.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:8786)")
+    swp.add_argument("--out", default="sweep.png", metavar="PNG", help="heatmap file, with --vary (sweep.png)")
     swp.add_argument("--json", action="store_true", help="print one JSON document")
     swp.set_defaults(handler=_cmd_sweep)
 
@@ -576,6 +612,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--scenario", help="scenario file to attach to the log")
     rec.add_argument("--clock", choices=("", *CLOCKS), default="", help="the world's clock, noted in the metadata")
     rec.set_defaults(handler=_cmd_record, interruptible=False)
+
+    rtr = command("router", "a zenoh router: the hub the other processes connect to", "zenoh")
+    rtr.add_argument("--name", default="router", help="its name in the roster (router)")
+    rtr.set_defaults(handler=_cmd_router, interruptible=False, mode="router")
     return parser
 
 

@@ -16,18 +16,23 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
+from formation.agents.geometry import slot_point
 from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
 from formation.protocol.body import Body
 from formation.protocol.errors import ScenarioError
 
+if TYPE_CHECKING:
+    from formation.deploy.scenario import Scenario
+
 SHAPES = ("column", "line", "wedge", "grid", "circle")
 START_MARGIN = 1.0
 """Metres beyond 2(D + d) between any two start positions."""
+START_PAD = 20.0
+"""Metres added on every side of a scenario's start and slot positions to make the box of random starts."""
 
 
 def slots(shape: str, followers: int, spacing: float) -> list[tuple[float, float]]:
@@ -92,6 +97,29 @@ class FleetSpec:
     approach: float = 10.0
     """Metres from its slot beyond which a follower approaches it castor first (docs/reactive.md)."""
 
+    @property
+    def command(self) -> str:
+        """The `formation scenario` options that write this spec (the defaults left out)."""
+        default = FleetSpec(self.shape, self.robots, self.spacing)
+        words = [f"--shape {self.shape}", f"--robots {self.robots}", f"--spacing {self.spacing:g}"]
+        if self.scatter is not None:
+            words.append(f"--scatter {self.scatter[0]:g} {self.scatter[1]:g}")
+        if self.v_max is not None or self.omega_max != default.omega_max:
+            v_max = 2.0 * self.lead_speed if self.v_max is None else self.v_max
+            words.append(f"--limits {v_max:g} {self.omega_max:g}")
+        for flag, value, base in (
+            ("--seed", self.seed, default.seed),
+            ("--lead-speed", self.lead_speed, default.lead_speed),
+            ("--range", self.range, default.range),
+            ("--duration", self.duration, default.duration),
+            ("--dt", self.dt, default.dt),
+        ):
+            if value != base:
+                words.append(f"{flag} {value:g}")
+        if self.assign != default.assign:
+            words.append(f"--assign {self.assign}")
+        return " ".join(words)
+
 
 def start_poses(spec: FleetSpec, offsets: Sequence[tuple[float, float]]) -> list[tuple[float, float, float]]:
     """The followers' start poses: uniform in the scatter box, random headings, apart by 2(D + d) + margin."""
@@ -107,20 +135,58 @@ def start_poses(spec: FleetSpec, offsets: Sequence[tuple[float, float]]) -> list
         raise ScenarioError(
             "--scatter", "W H", f"a {width:g} x {height:g} m box is too small for {len(offsets)} robots {gap:g} m apart"
         )
+    import numpy as np  # here: the command line lists the shapes without loading numpy
+
     rng = np.random.default_rng(np.random.SeedSequence(spec.seed))
-    taken = [(0.0, 0.0)]
+    box = (cx - width / 2, cx + width / 2, cy - height / 2, cy + height / 2)
+    poses = draw_points(rng, len(offsets), box, [(0.0, 0.0)], gap)
+    return [(round(x, 4), round(y, 4), round(th, 4)) for x, y, th in poses]
+
+
+def draw_points(
+    rng: Any, count: int, box: tuple[float, float, float, float], fixed: Sequence[tuple[float, float]], gap: float
+) -> list[tuple[float, float, float]]:
+    """`count` poses uniform in box = (x0, x1, y0, y1) with uniform headings, each more than `gap` from
+    the fixed points and from each other (a point too close is redrawn)."""
+    x0, x1, y0, y1 = box
+    taken = list(fixed)
     poses = []
-    for _ in offsets:
+    for _ in range(count):
         for _attempt in range(10000):
-            x = cx + float(rng.uniform(-width / 2, width / 2))
-            y = cy + float(rng.uniform(-height / 2, height / 2))
+            x, y = float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1))
             if all(math.dist((x, y), p) > gap for p in taken):
                 break
         else:
-            raise ScenarioError("--scatter", "W H", f"could not place {len(offsets)} robots {gap:g} m apart in the box")
+            raise ScenarioError("--scatter", "W H", f"could not place {count} robots {gap:g} m apart in the box")
         taken.append((x, y))
-        poses.append((round(x, 4), round(y, 4), round(float(rng.uniform(-math.pi, math.pi)), 4)))
+        poses.append((x, y, float(rng.uniform(-math.pi, math.pi))))
     return poses
+
+
+def start_box(scenario: Scenario, pad: float = START_PAD) -> tuple[float, float, float, float]:
+    """The box of random starts for a scenario: its robots' start positions and its followers' slots at
+    t = 0 (offsets from the leader's start pose), with `pad` metres on every side."""
+    x, y, theta = scenario.leader.pose
+    c, s = math.cos(theta), math.sin(theta)
+    points = [(r.pose[0], r.pose[1]) for r in scenario.robots]
+    points += [slot_point(x, y, c, s, *f.offset) for f in scenario.followers]
+    xs, ys = [p[0] for p in points], [p[1] for p in points]
+    return min(xs) - pad, max(xs) + pad, min(ys) - pad, max(ys) + pad
+
+
+def random_starts(
+    scenario: Scenario, seed: int, trial: int, box: tuple[float, float, float, float] | None = None
+) -> dict[str, tuple[float, float, float]]:
+    """Trial `trial`'s random start poses of the followers (the leader keeps its own): uniform in `box`
+    (default `start_box`), random headings, no two within 2(D + d) + START_MARGIN. The same (seed, trial)
+    always gives the same poses, on any machine and whichever process draws them."""
+    import numpy as np
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, trial]))
+    fixed = [(r.pose[0], r.pose[1]) for r in scenario.robots if r.role == "leader"]
+    gap = scenario.body.unsafe_distance + START_MARGIN
+    poses = draw_points(rng, len(scenario.followers), box or start_box(scenario), fixed, gap)
+    return {f.id: pose for f, pose in zip(scenario.followers, poses, strict=True)}
 
 
 def least_cost_assignment(cost: Sequence[Sequence[float]]) -> list[int]:
@@ -187,7 +253,7 @@ def scenario_toml(spec: FleetSpec) -> str:
     name = spec.name or f"{spec.shape}{spec.robots}"
     lines = [
         f"# {spec.robots} robots in a {spec.shape}, {spec.spacing:g} m apart, from random starts (seed {spec.seed}).",
-        "# Written by `formation scenario`.",
+        f"# Written by `formation scenario {spec.command}`.",
         "[run]",
         f'name = "{name}"',
         f"duration = {spec.duration!r}",

@@ -1,16 +1,22 @@
-"""`formation sweep`: contact-free and converged rates over a grid of channel faults on every link.
+"""`formation sweep`: contact-free and converged rates over random starts, crossed with a grid of channel faults.
 
-Each grid point adds channel faults to the scenario (`--vary latency.delay=0,0.1` makes the fault
-`latency delay=...` on all links); each trial runs it in process with its own seed (the seed drives loss,
-jitter and noise draws). The in-process run is the lockstep run (tested byte for byte), so these rates
-are those of the distributed system under the same channel.
+Every trial draws the followers' start poses and headings at random (seeded) and runs the scenario in
+process. Without `--vary` the rates are the scenario's own; each `--vary KIND.KEY=V1,V2,...` adds a channel
+fault on every link at each grid value, and every grid point runs the same trials (the same starts, the same
+seeds). The in-process run is the lockstep run (tested byte for byte), so these are the rates of the
+distributed system under the same channel.
+
+The document depends only on the scenario, the overrides, the grid, the number of trials and the seed (and
+a `wall_time`): trial k of every grid point always gets the same starts and the same seed, and the results
+are gathered in trial order whichever executor ran them, local processes or a Dask cluster.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 import multiprocessing
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +24,9 @@ from typing import Any
 from formation.analysis.progress import Progress
 from formation.protocol.errors import ScenarioError
 from formation.world.faults import CHANNEL, KINDS, P
+
+Z95 = 1.959963984540054
+"""The normal quantile of a two-sided 95 % interval."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +70,51 @@ def _faults(axes: Sequence[Axis], point: tuple[float, ...]) -> list[str]:
     return out
 
 
+@dataclass(frozen=True, slots=True)
+class Job:
+    """One trial at one grid point: everything a worker needs, as plain data (it pickles to any executor)."""
+
+    text: str
+    """The scenario file's text."""
+    source: str
+    overrides: tuple[str, ...]
+    faults: tuple[str, ...]
+    seed: int
+    trial: int
+
+
+def trial(job: Job) -> tuple[bool, bool, float]:
+    """Run one trial: (contact-free, converged, minimum separation)."""
+    from formation.deploy.generate import random_starts
+    from formation.deploy.scenario import scenario_from_text
+    from formation.deploy.simulate import simulate
+
+    base = scenario_from_text(job.text, job.source, Path(job.source).stem, job.overrides)
+    starts = random_starts(base, job.seed, job.trial)
+    placed = [f"robots.{rid}.pose=[{x!r}, {y!r}, {th!r}]" for rid, (x, y, th) in starts.items()]
+    run_seed = f"run.seed={job.seed * 1_000_003 + job.trial}"
+    scenario = scenario_from_text(
+        job.text, job.source, Path(job.source).stem, [*job.overrides, *placed, run_seed], None, job.faults
+    )
+    doc = simulate(scenario).summary()
+    return doc["contacts"] == 0, bool(doc["converged"]), float(doc["min_separation"])
+
+
+def wilson(successes: int, trials: int) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a rate: honest at 0 % and 100 % and for few trials."""
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    z2 = Z95 * Z95
+    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = Z95 * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
+    # At 0 and at n successes an end is exactly 0 or 1; floating point would leave it a hair inside.
+    return (0.0 if successes == 0 else centre - half), (1.0 if successes == trials else centre + half)
+
+
+Executor = Callable[[Callable[[Job], tuple[bool, bool, float]], list[Job]], Iterable[tuple[bool, bool, float]]]
+
+
 def _worker() -> None:
     """A worker leaves SIGINT to the parent (a terminal's Ctrl-C reaches the whole process group)."""
     import signal
@@ -68,41 +122,71 @@ def _worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _trial(job: tuple[str, list[str], list[str], int]) -> tuple[bool, bool]:
-    from formation.deploy.scenario import load_scenario
-    from formation.deploy.simulate import simulate
+def local_executor(workers: int = 2) -> Executor:
+    """Trials in this machine's processes (spawned: zenoh-free, fork-free), results in job order."""
 
-    path, overrides, faults, seed = job
-    scenario = load_scenario(path, [*overrides, f"run.seed={seed}"], None, faults)
-    doc = simulate(scenario).summary()
-    return doc["contacts"] == 0, bool(doc["converged"])
+    def run(fn: Callable[[Job], tuple[bool, bool, float]], jobs: list[Job]) -> Iterable[tuple[bool, bool, float]]:
+        with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker) as pool:
+            yield from pool.imap(fn, jobs, chunksize=max(1, len(jobs) // (workers * 16)))
+
+    return run
+
+
+def dask_executor(address: str) -> Executor:
+    """Trials on a Dask distributed cluster (the optional extra `formation[cluster]`), results in job order."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ScenarioError(
+            "--scheduler", address, "needs the Dask distributed package: pip install 'formation[cluster]'"
+        ) from None
+
+    def run(fn: Callable[[Job], tuple[bool, bool, float]], jobs: list[Job]) -> Iterable[tuple[bool, bool, float]]:
+        with Client(address, timeout="30s") as client:
+            futures = client.map(fn, jobs, pure=False)
+            for future in futures:
+                yield future.result()
+
+    return run
 
 
 def sweep(
-    path: str, axes: Sequence[Axis], trials: int, overrides: Sequence[str] = (), workers: int = 2
+    path: str,
+    axes: Sequence[Axis],
+    trials: int,
+    overrides: Sequence[str] = (),
+    seed: int = 0,
+    executor: Executor | None = None,
 ) -> dict[str, Any]:
+    """Rates per grid point (one point, the scenario itself, without axes)."""
+    text = Path(path).read_text(encoding="utf-8")
     points = list(itertools.product(*(a.values for a in axes)))
-    jobs = [(path, list(overrides), _faults(axes, p), seed) for p in points for seed in range(1, trials + 1)]
+    jobs = [Job(text, path, tuple(overrides), tuple(_faults(axes, p)), seed, k) for p in points for k in range(trials)]
     progress = Progress("sweep", len(jobs))
-    results: list[tuple[bool, bool]] = []
-    with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker) as pool:
-        for result in pool.imap(_trial, jobs):
-            results.append(result)
-            progress.advance()
+    results: list[tuple[bool, bool, float]] = []
+    for result in (executor or local_executor())(trial, jobs):
+        results.append(result)
+        progress.advance()
     progress.done()
     rows = []
     for n, point in enumerate(points):
         chunk = results[n * trials : (n + 1) * trials]
+        free, conv = sum(c for c, _, _ in chunk), sum(v for _, v, _ in chunk)
+        both = sum(c and v for c, v, _ in chunk)
         rows.append(
             {
                 **{a.label: v for a, v in zip(axes, point, strict=True)},
                 "faults": _faults(axes, point),
-                "contact_free": sum(c for c, _ in chunk) / trials,
-                "converged": sum(v for _, v in chunk) / trials,
-                "both": sum(c and v for c, v in chunk) / trials,
+                "contact_free": free / trials,
+                "contact_free_95": list(wilson(free, trials)),
+                "converged": conv / trials,
+                "converged_95": list(wilson(conv, trials)),
+                "both": both / trials,
+                "both_95": list(wilson(both, trials)),
+                "min_separation": min(m for _, _, m in chunk),
             }
         )
-    return {"scenario": path, "trials": trials, "axes": [a.label for a in axes], "rows": rows}
+    return {"scenario": path, "trials": trials, "seed": seed, "axes": [a.label for a in axes], "rows": rows}
 
 
 def heatmap(doc: dict[str, Any], axes: Sequence[Axis], out: Path) -> Path:
@@ -130,7 +214,7 @@ def heatmap(doc: dict[str, Any], axes: Sequence[Axis], out: Path) -> Path:
     for (i, j), value in np.ndenumerate(grid):
         ax.text(j, i, f"{100 * value:.0f}%", ha="center", va="center", fontsize=9)
     fig.colorbar(image, ax=ax, label="contact-free and converged")
-    ax.set_title(f"{Path(doc['scenario']).stem}: {doc['trials']} trials per cell")
+    ax.set_title(f"{Path(doc['scenario']).stem}: {doc['trials']} random starts per cell")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

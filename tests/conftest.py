@@ -51,6 +51,12 @@ class Fleet:
         self.started.append(proc)
         return proc
 
+    def spawn(self, *argv: str, **popen: Any) -> subprocess.Popen[str]:
+        """Any other program (a Dask scheduler, a router), killed at teardown like the rest."""
+        proc = subprocess.Popen(list(argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+        self.started.append(proc)
+        return proc
+
     def pids(self) -> list[int]:
         """Every live process whose command line carries this fleet's name."""
         found = []

@@ -1,0 +1,109 @@
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+
+import pytest
+
+from formation.deploy.generate import START_MARGIN, random_starts, start_box
+from formation.deploy.scenario import bundled
+from formation.deploy.sweep import dask_executor, local_executor, parse_axis, sweep, wilson
+from formation.protocol.errors import ScenarioError
+from formation.protocol.transport import free_port
+from tests.conftest import Cli, Fleet, scenario
+
+SHORT = ("run.duration=15",)
+
+
+def test_random_starts_are_seeded_apart_and_inside_the_box() -> None:
+    base = scenario("line")
+    box = start_box(base)
+    first = random_starts(base, 7, 3)
+    assert first == random_starts(base, 7, 3)
+    assert first != random_starts(base, 7, 4) and first != random_starts(base, 8, 3)
+    assert set(first) == {f.id for f in base.followers}
+    gap = base.body.unsafe_distance + START_MARGIN
+    points = [base.leader.pose[:2], *((x, y) for x, y, _ in first.values())]
+    assert all(math.dist(a, b) > gap for i, a in enumerate(points) for b in points[i + 1 :])
+    for x, y, theta in first.values():
+        assert box[0] <= x <= box[1] and box[2] <= y <= box[3] and -math.pi <= theta <= math.pi
+
+
+def test_the_start_box_holds_every_start_and_every_slot_with_its_padding() -> None:
+    base = scenario("column")  # R at (100, 0) heading +x; slots 15 and 30 m behind it; F2 starts at (50, -15)
+    assert start_box(base, pad=20.0) == (30.0, 120.0, -35.0, 20.0)
+
+
+def test_wilson_interval_is_honest_at_the_ends_and_contains_the_rate() -> None:
+    low, high = wilson(10, 10)
+    assert high == 1.0 and low == pytest.approx(0.7225, abs=1e-4)  # the textbook 10/10 value
+    low, high = wilson(0, 10)
+    assert low == 0.0 and high == pytest.approx(0.2775, abs=1e-4)
+    for k in range(0, 21):
+        low, high = wilson(k, 20)
+        assert low <= k / 20 <= high
+    assert wilson(0, 0) == (0.0, 1.0)
+
+
+def test_axes_name_only_numeric_keys_of_channel_faults() -> None:
+    axis = parse_axis("loss.p=0,0.1,0.3")
+    assert (axis.label, axis.values) == ("loss.p", (0.0, 0.1, 0.3))
+    for bad in ("loss.p", "loss=0.1", "crash.at=1,2", "loss.p=a,b", "nosuch.p=1"):
+        with pytest.raises(ScenarioError):
+            parse_axis(bad)
+
+
+def test_the_document_does_not_depend_on_the_executor_or_its_worker_count() -> None:
+    path = str(bundled("column"))
+    one = sweep(path, [], 3, SHORT, seed=5, executor=local_executor(1))
+    two = sweep(path, [], 3, SHORT, seed=5, executor=local_executor(2))
+    assert one == two
+    assert one["rows"][0]["contact_free_95"] == list(wilson(round(3 * one["rows"][0]["contact_free"]), 3))
+
+
+def test_a_grid_point_at_zero_is_the_baseline_run() -> None:
+    path = str(bundled("column"))
+    base = sweep(path, [], 2, SHORT, seed=1, executor=local_executor(1))
+    grid = sweep(path, [parse_axis("loss.p=0,0.5")], 2, SHORT, seed=1, executor=local_executor(1))
+    assert grid["rows"][0]["faults"] == [] and grid["rows"][1]["faults"] == ["loss p=0.5"]
+    assert grid["rows"][0]["min_separation"] == base["rows"][0]["min_separation"]
+
+
+@pytest.mark.process
+def test_a_dask_cluster_gives_the_local_table(fleet: Fleet) -> None:
+    pytest.importorskip("distributed")
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    # Separate processes, as on a cluster; without a nanny a worker is one process, the one started here.
+    fleet.spawn(sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", str(port),
+                "--no-dashboard")  # fmt: skip
+    for k in range(2):
+        fleet.spawn(sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1", "--no-nanny",
+                    "--no-dashboard", "--name", f"worker-{k}")  # fmt: skip
+    from distributed import Client
+
+    with Client(address, timeout="60s") as client:
+        deadline = time.monotonic() + 60
+        while len(client.scheduler_info()["workers"]) < 2:
+            assert time.monotonic() < deadline, "two Dask workers did not join the scheduler"
+            time.sleep(0.2)
+        ran_on = client.run(lambda: "up")
+    assert len(ran_on) == 2
+    path = str(bundled("column"))
+    axes = [parse_axis("loss.p=0,0.3")]
+    remote = sweep(path, axes, 3, SHORT, seed=4, executor=dask_executor(address))
+    local = sweep(path, axes, 3, SHORT, seed=4, executor=local_executor(2))
+    assert remote == local
+
+
+@pytest.mark.process
+def test_the_command_prints_rates_with_intervals_and_a_document_that_is_the_library_s(cli: Cli) -> None:
+    args = ("sweep", "column", "--trials", "2", "--seed", "3", "--set", SHORT[0])
+    table = cli(*args)
+    assert table.returncode == 0, table.stderr
+    assert "2 random starts per row (seed 3), 95 % Wilson intervals" in table.stdout
+    doc = json.loads(cli(*args, "--json").stdout)
+    assert doc.pop("wall_time") > 0
+    assert doc == sweep(str(bundled("column")), [], 2, SHORT, seed=3, executor=local_executor(1))

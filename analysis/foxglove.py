@@ -21,8 +21,11 @@ from formation.protocol.wire import decode_event, decode_truth
 SCENE_TOPIC = "/formation/scene"
 LOG_TOPIC = "/formation/events"
 SCENE_PERIOD = 0.1
-"""Seconds of simulated time between scene updates (10 Hz is plenty for a viewer)."""
-TRAIL_POINTS = 300
+"""Seconds of simulated time between scene updates (10 Hz is plenty for a viewer), for up to SCENE_ROBOTS
+robots; a larger fleet updates proportionally less often (1 Hz at 100 robots), to keep the JSON affordable."""
+SCENE_ROBOTS = 10
+TRAIL_POINTS = 100
+"""Points of each robot's trail, one per scene update: the last TRAIL_POINTS * SCENE_PERIOD seconds (10 s)."""
 
 MODE_COLOURS: dict[str, tuple[float, float, float]] = {
     "vr": (0.20, 0.45, 0.85),
@@ -173,11 +176,11 @@ class SceneBuilder:
 
     def update(self, truth: Truth) -> bytes | None:
         """The JSON scene update for this tick, or None between updates."""
-        for rid, (x, y, _) in zip(truth.ids, truth.poses, strict=True):
-            self.trails.setdefault(rid, deque(maxlen=TRAIL_POINTS)).append((x, y))
         if truth.t + 1e-9 < self.next_time:
             return None
-        self.next_time = truth.t + self.period
+        for rid, (x, y, _) in zip(truth.ids, truth.poses, strict=True):
+            self.trails.setdefault(rid, deque(maxlen=TRAIL_POINTS)).append((x, y))
+        self.next_time = truth.t + self.period * max(1.0, len(truth.ids) / SCENE_ROBOTS)
         t = truth.t
         entities = []
         for rid, (x, y, th), mode, live in zip(truth.ids, truth.poses, truth.modes, truth.live, strict=True):

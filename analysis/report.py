@@ -108,6 +108,8 @@ def summary_from_log(
         latency = stats.get("latency") or {}
         doc["latency"] = {"p50": latency.get("p50"), "p99": latency.get("p99")}
         doc["missed_ticks"] = int(stats.get("missed_ticks", 0))
+        doc["missed_on_time"] = int(stats.get("missed_on_time", 0))
+        doc["overruns"] = int(stats.get("overruns", 0))
         doc["late_commands"] = int(stats.get("late_commands", 0))
     return doc
 

@@ -2,7 +2,7 @@
 
     python bench/analyze.py [--duration 120] [--repeat 3] [--log FILE.mcap]
 
-Writes (once) the swarm30 scenario's log with `formation simulate --out` (30 robots, 91 samples a tick),
+Writes (once) the wedge30 scenario's log with `formation simulate --out` (30 robots, 91 samples a tick),
 then times in the same run: the mcap library iterating every message of the file (the ceiling: no
 decoding, no work, garbage collector off as in analyze), and `analysis.report.analyze` producing the full
 document. Reports both rates and
@@ -37,7 +37,7 @@ def mcap_alone(path: Path) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--duration", type=float, default=120.0, help="simulated seconds of swarm30 to log")
+    parser.add_argument("--duration", type=float, default=120.0, help="simulated seconds of wedge30 to log")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--log", help="use this log instead of writing one")
     args = parser.parse_args()
@@ -45,11 +45,11 @@ def main() -> int:
     from formation.deploy.scenario import bundled
 
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(args.log) if args.log else Path(tmp) / "swarm30.mcap"
+        path = Path(args.log) if args.log else Path(tmp) / "wedge30.mcap"
         if not args.log:
             started = time.perf_counter()
             subprocess.run(
-                [sys.executable, "-m", "formation.deploy.cli", "simulate", str(bundled("swarm30")), "--set",
+                [sys.executable, "-m", "formation.deploy.cli", "simulate", str(bundled("wedge30")), "--set",
                  f"run.duration={args.duration}", "--out", str(path)],
                 check=True, capture_output=True,
             )  # fmt: skip

@@ -69,6 +69,8 @@ def trial(job: tuple[str, int, list[str]]) -> dict[str, Any]:
         "max_speed": float(np.abs(result.commands[:, :, 0]).max()),
         "settled": None if None in settled else max(s for s in settled if s is not None),
         "stuck": [rid for rid, r in doc["robots"].items() if r["status"] == "stuck"],
+        "stuck_episodes": sum(1 for e in result.events if e.kind == "stuck"),
+        "safety_events": sum(1 for e in result.events if e.kind == "safety"),
         "unconverged": {rid: r["final_error"] for rid, r in doc["robots"].items() if r["final_error"] > 0.5},
         "wall_time": result.wall_time,
     }
@@ -93,7 +95,7 @@ def main() -> int:
         results = list(pool.map(trial, jobs))
     print(
         f"{'case':<11}{'trials':>7}{'contact-free':>14}{'converged':>11}{'min sep (m)':>13}"
-        f"{'worst |v|':>11}{'slowest settle':>16}{'stuck':>7}"
+        f"{'worst |v|':>11}{'slowest settle':>16}{'stuck at end':>14}{'stuck episodes':>16}{'safety':>8}"
     )
     for name in args.cases:
         rows = [r for r in results if r["case"] == name]
@@ -103,7 +105,9 @@ def main() -> int:
         print(
             f"{name:<11}{len(rows):>7}{free:>13.0%}{conv:>11.0%}{min(r['min_separation'] for r in rows):>13.2f}"
             f"{max(r['max_speed'] for r in rows):>9.2f} m/s{(max(settles) if settles else float('nan')):>13.1f} s"
-            f"{sum(bool(r['stuck']) for r in rows):>7}"
+            f"{sum(bool(r['stuck']) for r in rows):>14}"
+            f"{sum(r['stuck_episodes'] for r in rows) / len(rows):>11.2f}/trial"
+            f"{sum(r['safety_events'] for r in rows) / len(rows):>8.1f}"
         )
         for r in rows:
             if r["contacts"] or not r["converged"]:

@@ -13,9 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from formation.protocol.body import Body, Limits
 from formation.protocol.messages import Broadcast, Event, Observation, Truth
@@ -23,6 +21,9 @@ from formation.protocol.spatial import pairs_within, within
 from formation.protocol.stats import percentiles
 from formation.protocol.unicycle import arc_step, wrap_angle
 from formation.world.faults import REORDER_MAX_TICKS, Fault
+
+if TYPE_CHECKING:  # a robot process loads this module for its scenario and never needs numpy at run time
+    import numpy as np
 
 Pose = tuple[float, float, float]
 Triple = tuple[float, float, float]
@@ -91,6 +92,11 @@ class LinkStats:
     ticks: int = 0
     wall_time: float = 0.0
     missed_ticks: int = 0
+    """Robot-ticks integrated without that tick's command (realtime)."""
+    missed_on_time: int = 0
+    """Of those, the ones whose tick the world started on time: the robots' own misses."""
+    overruns: int = 0
+    """Ticks the world itself started late (realtime; `Pacer`)."""
     late_commands: int = 0
     invalid: int = 0
     latencies: list[float] = field(default_factory=list)
@@ -101,10 +107,42 @@ class LinkStats:
             "ticks": self.ticks,
             "wall_time": self.wall_time,
             "missed_ticks": self.missed_ticks,
+            "missed_on_time": self.missed_on_time,
+            "overruns": self.overruns,
             "late_commands": self.late_commands,
             "invalid": self.invalid,
             "latency": {**percentiles(self.latencies), "n": len(self.latencies)} if self.latencies else None,
         }
+
+
+OVERRUN_SLACK = 0.5
+"""A realtime tick that starts more than this fraction of dt after its deadline is an overrun."""
+
+
+@dataclass
+class Pacer:
+    """The realtime schedule: one tick per deadline, dt apart, and never a burst of ticks to catch up.
+
+    A tick that starts more than OVERRUN_SLACK dt after its deadline is an *overrun* (the world itself was
+    late: a stall, a busy core); the deadlines it slept through are dropped and the schedule starts again
+    from now, so that the robots always get a whole tick to answer. Simulated time then runs behind the wall
+    clock by the time lost. (The alternative, one long tick over the elapsed interval, would break the fixed
+    step every law and metric is built on.)
+    """
+
+    period: float
+    due: float
+    overruns: int = 0
+
+    def start(self, now: float) -> bool:
+        """A tick starts at `now` (at or after `due`); returns whether it is an overrun, and sets the next due."""
+        late = now - self.due > OVERRUN_SLACK * self.period
+        if late:
+            self.overruns += 1
+            self.due = now + self.period
+        else:
+            self.due += self.period
+        return late
 
 
 Pending = Mapping[int, tuple[tuple[Broadcast, ...], ...]]
@@ -143,6 +181,8 @@ class WorldConfig:
         return WorldState(0, self.start)
 
     def generator(self) -> np.random.Generator:
+        import numpy as np
+
         return np.random.default_rng(self.seed)
 
 
@@ -185,34 +225,40 @@ def transmit(
     """
     channel = params.channel
     dt = params.dt
+    ids = params.ids
     due = tick + channel.lag_ticks(dt)
     faults = channel.active_faults(tick * dt)
     ranges = [f for f in faults if f.kind == "range"]
-    sending = {rid: broadcasts[rid] for rid in params.ids if rid in broadcasts}
-    n = len(params.ids)
+    sent = [broadcasts.get(rid) for rid in ids]
+    n = len(ids)
     reach = within(poses, channel.range) if math.isfinite(channel.range) else None
-    rows: dict[int, list[list[Broadcast]]] = {}
-    for i, rid in enumerate(params.ids):
-        senders = params.ids if reach is None else [params.ids[j] for j in reach[i]]
-        for sender in senders:
-            b = sending.get(sender)
-            if b is None or sender == rid:
+    everyone = range(n)
+    loss = channel.loss
+    rows: dict[int, list[list[Broadcast]]] = {due: [[] for _ in everyone]}
+    for i, rid in enumerate(ids):
+        row = rows[due][i]
+        for j in everyone if reach is None else reach[i]:
+            b = sent[j]
+            if b is None or j == i:
                 continue
-            if ranges and _out_of_range(ranges, poses, params.ids.index(sender), i, sender, rid):
+            if ranges and _out_of_range(ranges, poses, j, i, ids[j], rid):
                 continue
-            if channel.loss > 0.0 and rng.random() < channel.loss:
+            if loss > 0.0 and rng.random() < loss:
                 continue
             if not faults:
-                rows.setdefault(due, [[] for _ in range(n)])[i].append(b)
+                row.append(b)
                 continue
             for arrival in _through_faults(faults, b.id, rid, due, dt, rng):
-                rows.setdefault(arrival, [[] for _ in range(n)])[i].append(b)
+                if arrival not in rows:
+                    rows[arrival] = [[] for _ in everyone]
+                rows[arrival][i].append(b)
     out = dict(pending)
     for arrival, lists in rows.items():
         earlier = out.get(arrival)
-        out[arrival] = tuple((*earlier[i], *lists[i]) if earlier is not None else tuple(lists[i]) for i in range(n))
-    if due not in out:
-        out[due] = tuple(() for _ in range(n))
+        if earlier is None:
+            out[arrival] = tuple(map(tuple, lists))
+        else:
+            out[arrival] = tuple((*earlier[i], *lists[i]) if lists[i] else earlier[i] for i in everyone)
     return out
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 import time
 from pathlib import Path
@@ -102,15 +103,30 @@ def test_robustness_vss_fluctuates_less_than_fl_at_k_1_5_but_not_at_k_0_5() -> N
     assert abs(vss["dy"]["mean"] - 10.0) < abs(fl["dy"]["mean"] - 10.0)
 
 
-def test_every_follower_of_thirty_hears_the_reference_after_one_exchange() -> None:
-    """Decentralised start: a follower holds only until the first broadcast arrives (one tick)."""
-    result = simulate(scenario("swarm30", "run.duration=0.5"))
-    traj = result.trajectory
+def test_every_follower_of_thirty_hears_the_reference_one_tick_per_hop() -> None:
+    """The range is shorter than the fleet: the reference reaches a follower through relays, one hop per tick,
+    and every follower leaves `hold` at the tick its hop count from the reference says."""
+    from formation.protocol.spatial import within
+
+    sc = scenario("wedge30", "run.duration=1")
+    assert math.isfinite(sc.channel.range)
+    reach = within([r.pose for r in sc.robots], sc.channel.range)
+    hops, frontier = {0: 0}, [0]  # breadth first from R over the links of the start poses
+    while frontier:
+        nxt = []
+        for i in frontier:
+            for j in reach[i]:
+                if j not in hops:
+                    hops[j] = hops[i] + 1
+                    nxt.append(j)
+        frontier = nxt
+    assert max(hops.values()) >= 2 and len(hops) == 30  # connected, and some followers only through relays
+    traj = simulate(sc).trajectory
     hold = MODE_CODE["hold"]
-    followers = [k for k, rid in enumerate(traj.ids) if rid in traj.offsets]
-    assert len(followers) == 29
-    assert (traj.modes[0, followers] == hold).all()
-    assert not (traj.modes[1:, followers] == hold).any()
+    for k, rid in enumerate(traj.ids):
+        if rid in traj.offsets:
+            first = int(np.flatnonzero(traj.modes[:, k] != hold)[0])
+            assert first == hops[k], rid
 
 
 @pytest.mark.process
@@ -179,7 +195,7 @@ def test_at_exactly_2_d_plus_d_the_switch_the_unsafe_time_and_the_events_agree(g
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_cuts_a_simulation_short_with_130_and_a_finished_log(fleet: Fleet, tmp_path: Path, sig: int) -> None:
     log = tmp_path / "cut.mcap"
-    proc = fleet.cli("simulate", "swarm30", "--out", str(log))
+    proc = fleet.cli("simulate", "wedge30", "--out", str(log))
     deadline = time.monotonic() + 60
     while not (log.exists() and log.stat().st_size > 0) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -187,3 +203,45 @@ def test_a_signal_cuts_a_simulation_short_with_130_and_a_finished_log(fleet: Fle
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert read_run(log).complete
+
+
+def test_neighbours_beyond_the_relevance_radius_change_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Skipping far neighbours is a saving, not an approximation: the run is the same to the bit."""
+    import dataclasses
+
+    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.scenario import Scenario, scenario_from_text
+
+    sc = scenario_from_text(scenario_toml(FleetSpec("grid", 9, 12.0, seed=2, duration=40.0)), "grid9", "grid9")
+    assert sc.agent_config("F1").relevance < 40.0
+    filtered = simulate(sc)
+    original = Scenario.agent_config
+    monkeypatch.setattr(
+        Scenario, "agent_config", lambda self, rid: dataclasses.replace(original(self, rid), neighbour_radius=1e9)
+    )
+    everyone = simulate(sc)
+    assert np.array_equal(filtered.trajectory.poses, everyone.trajectory.poses)
+    assert np.array_equal(filtered.commands, everyone.commands)
+
+
+@pytest.mark.parametrize("name", ["column", "line"])
+def test_section_5_1_stays_contact_free_and_converged_with_real_motor_limits(name: str) -> None:
+    sc = scenario(name, "limits.v_max=5", "limits.omega_max=0.5")
+    result = simulate(sc)
+    doc = result.summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc
+    # The robots planned within the limits: the world never had to clamp a command.
+    assert doc["saturated_ticks"] == 0
+    assert np.abs(result.commands[:, :, 0]).max() <= 5.0 and np.abs(result.commands[:, :, 1]).max() <= 0.5
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_seeded_random_starts_of_nine_robots_are_contact_free(seed: int) -> None:
+    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.scenario import scenario_from_text
+
+    spec = FleetSpec("grid" if seed % 2 else "wedge", 9, 20.0, seed=seed, range=80.0, duration=150.0)
+    sc = scenario_from_text(scenario_toml(spec), f"nine#{seed}", "nine")
+    doc = simulate(sc).summary()
+    assert doc["contacts"] == 0 and doc["min_separation"] >= sc.body.contact_distance + sc.safety.margin - 1e-6
+    assert doc["saturated_ticks"] == 0

@@ -125,3 +125,22 @@ def test_proximity_events_fire_once_on_entry_per_level() -> None:
     assert [e.kind for e in events] == ["contact"]
     events, close = proximity_events(params, contact, 0.3, close)
     assert events == []
+
+
+def test_the_world_clamps_an_over_limit_command_and_says_so_once() -> None:
+    from formation.protocol.body import Limits
+    from formation.world.model import begin_tick, finish_tick
+
+    params = WorldParams(("A", "B"), 0.1, limits=Limits(v_max=5.0, omega_max=0.5, a_max=10.0))
+    state = WorldState(0, ((0.0, 0.0, 0.0), (50.0, 0.0, 0.0)))
+    rng = np.random.default_rng(0)
+    kinds = []
+    for k in range(3):
+        _, state = begin_tick(params, state, rng)
+        done = finish_tick(params, state, [(300.0, -4.0), (1.0, 0.0)], ["vr", "vr"], [True, True], {}, rng)
+        state = done.state
+        kinds += [(k, e.kind, e.robot) for e in done.events]
+        # What the world integrated is what the motors can do: at most a_max dt faster than the tick before.
+        assert done.truth.commands[0] == (min(5.0, 1.0 * (k + 1)), -0.5)
+        assert done.truth.commands[1] == (1.0, 0.0) and done.truth.saturated == (True, False)
+    assert kinds == [(0, "saturation", "A")]  # an event when it starts, not every tick

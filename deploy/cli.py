@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import signal
@@ -141,6 +140,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     path = _scenario_path(args)
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     out = Path(args.out) if args.out else default_log_path()
+    netns = _namespaces(args, scenario)
+    _check_profile(args, scenario.ids)
     launch = Launch(
         scenario,
         path,
@@ -152,6 +153,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         listen=args.listen,
         fleet=args.fleet,
         progress=sys.stderr.isatty() and not args.quiet,
+        profile=args.profile,
+        certs=args.certs,
+        connect=tuple(args.connect or ()),
+        netns=netns,
     )
     code, doc = run_launch(launch, window)
     if doc is not None:
@@ -168,6 +173,42 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return code
 
 
+def _namespaces(args: argparse.Namespace, scenario: Any) -> Any:
+    """The run's network namespaces (--netns), after checking they can be made; None without the flag."""
+    from formation.deploy.netns import Namespaces
+
+    link_down = [f for f in scenario.faults if f.kind == "link-down"]
+    if not args.netns:
+        if link_down:
+            raise ScenarioError("--fault", "link-down", "acts on a namespace's link: it needs --netns")
+        return None
+    if args.profile == "secure" or args.connect or args.listen:
+        raise ScenarioError(
+            "--netns", "", "runs its own router on the namespaces' subnet, in the local or hosts profile"
+        )
+    Namespaces.check()
+    return Namespaces()
+
+
+def _check_profile(args: argparse.Namespace, robots: Sequence[str]) -> None:
+    """Bad profile input is said once, before any process starts: every certificate the run needs is checked."""
+    from formation.protocol.security import SERVICE_NAMES, load_identity
+    from formation.protocol.transport import ZenohOptions
+
+    if args.profile == "local" and args.connect:
+        raise ScenarioError("--connect", args.connect[0], "routers are given in the hosts and secure profiles")
+    if args.profile != "secure":
+        if args.certs:
+            raise ScenarioError("--certs", args.certs, "only the secure profile uses certificates")
+        return
+    if not args.certs:
+        raise ScenarioError("--certs", "", "the secure profile needs --certs DIR (write it with formation certs)")
+    options = ZenohOptions(profile="secure", certs=args.certs)
+    options.endpoints([*(args.connect or ()), *([args.listen] if args.listen else [])], [])
+    for name in [*SERVICE_NAMES, *robots]:
+        load_identity(args.certs, name)
+
+
 def _cmd_agent(args: argparse.Namespace) -> int:
     from formation.agents.node import AgentOptions, run_agent
     from formation.deploy.scenario import load_scenario
@@ -175,7 +216,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario, args.set or (), args.controller)
     options = AgentOptions(
-        ZenohOptions.from_args(args), tuple(args.await_service or ()), args.start_timeout, args.world_timeout
+        ZenohOptions.from_args(args, args.id), tuple(args.await_service or ()), args.start_timeout, args.world_timeout
     )
     return run_agent(scenario.agent_config(args.id), options)
 
@@ -190,7 +231,7 @@ def _cmd_world(args: argparse.Namespace) -> int:
     # Process faults of the scenario file are the launcher's; given here by flag they could do nothing.
     refuse_process_faults(scenario.faults[len(scenario.faults) - len(args.fault or ()) :], "world")
     options = WorldOptions(
-        ZenohOptions.from_args(args),
+        ZenohOptions.from_args(args, "world"),
         args.clock,
         tuple(args.await_service or ()),
         args.start_timeout,
@@ -203,12 +244,10 @@ def _cmd_router(args: argparse.Namespace) -> int:
     from formation.deploy.router import run_router
     from formation.protocol.transport import DEFAULT_ENDPOINT, ZenohOptions
 
-    options = ZenohOptions.from_args(args)
+    options = ZenohOptions.from_args(args, args.name)
     if options.mode != "router":
         raise ScenarioError("--mode", options.mode, "a router runs in zenoh's router mode (leave --mode out)")
-    if not options.listen:
-        options = dataclasses.replace(options, listen=(DEFAULT_ENDPOINT,))
-    return run_router(options, args.name)
+    return run_router(options, args.name, DEFAULT_ENDPOINT)
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
@@ -228,7 +267,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
         args.scenario or "", list(args.set or ()), args.controller, fleet=args.fleet, clock=args.clock,
         faults=args.fault or (),
     )  # fmt: skip
-    return run_recorder(RecordConfig(Path(args.out), text, metadata, body), ZenohOptions.from_args(args))
+    return run_recorder(RecordConfig(Path(args.out), text, metadata, body), ZenohOptions.from_args(args, "recorder"))
 
 
 def _ms(seconds: float | None) -> str:
@@ -377,6 +416,20 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_certs(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from formation.deploy.certs import write_certs
+    from formation.deploy.scenario import load_scenario
+
+    if not args.days > 0:
+        raise ScenarioError("--days", str(args.days), "must be > 0")
+    robots = load_scenario(_scenario_path(args)).ids
+    names = write_certs(Path(args.out), robots, tuple(args.host or ("localhost", "127.0.0.1")), args.days)
+    print(f"certs: {args.out}: ca.pem and {len(names)} certificates ({', '.join(names)}), {args.days:g} days")
+    return 0
+
+
 def _cmd_scenario(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -489,7 +542,7 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
 
 def build_parser() -> argparse.ArgumentParser:
     from formation.protocol.messages import CLOCKS
-    from formation.protocol.transport import add_fleet_flag
+    from formation.protocol.transport import add_fleet_flag, add_profile_flags
 
     parser = argparse.ArgumentParser(prog="formation", description=__doc__)
     # Commands that compute and may be abandoned at any point; the process commands manage their own waits.
@@ -516,9 +569,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="the router's endpoint, where outside clients connect (default: a free loopback port)",
     )
+    run.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="use these routers instead of starting one (hosts, secure); clients fail over between them",
+    )
     run.add_argument("--out", metavar="FILE.mcap", help="log file (default: runs/<timestamp>.mcap)")
     add_fleet_flag(run)
+    add_profile_flags(run)
     run.add_argument("--quiet", action="store_true", help="no live progress line")
+    run.add_argument(
+        "--netns", action="store_true", help="every process in its own network namespace, linked by veths (root)"
+    )
     run.set_defaults(handler=_cmd_run, interruptible=False)
 
     from formation.deploy.generate import SHAPES
@@ -540,6 +603,16 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     gen.add_argument("--out", required=True, metavar="FILE.toml")
     gen.set_defaults(handler=_cmd_scenario)
+
+    crt = command("certs", "write a CA and a certificate per process of a fleet (secure profile)")
+    crt.add_argument("--out", required=True, metavar="DIR", help="the certificate directory")
+    crt.add_argument("--scenario", help="the fleet's scenario: one certificate per robot id (default: column)")
+    crt.add_argument(
+        "--host", action="append", metavar="NAME_OR_IP",
+        help="a host name or address the processes are reached at (repeatable; default localhost and 127.0.0.1)",
+    )  # fmt: skip
+    crt.add_argument("--days", type=float, default=365.0, help="validity (365 days)")
+    crt.set_defaults(handler=_cmd_certs)
 
     swp = command(
         "sweep", "contact-free and converged rates from random starts, over a grid of faults", "scenario", "edits"

@@ -25,6 +25,7 @@ from typing import Any
 from formation.analysis.log import NotALogError, read_run, segment_path
 from formation.analysis.metrics import reference_of
 from formation.analysis.report import summary_from_log
+from formation.deploy.netns import Namespaces
 from formation.deploy.record import END_LIMIT
 from formation.deploy.scenario import Scenario
 from formation.protocol.stop import PARENT_ENV, STOP
@@ -57,6 +58,12 @@ class Launch:
     listen: str | None = None
     fleet: str = "default"
     progress: bool = False
+    profile: str = "local"
+    certs: str | None = None
+    connect: tuple[str, ...] = ()
+    """Routers to use instead of starting one (hosts and secure profiles); clients fail over between them."""
+    netns: Namespaces | None = None
+    """With --netns, every process in a network namespace of its own (deploy/netns.py)."""
     children: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     injected: set[subprocess.Popen[bytes]] = field(default_factory=set)
     """Processes the fault plan killed: their exit is not a failure of the run."""
@@ -81,14 +88,38 @@ class Launch:
 
     def _spawn(self, name: str, argv: list[str]) -> None:
         env = {**os.environ, PARENT_ENV: str(os.getpid())}
+        # `ip netns exec` execs the program in place: the child is still the launcher's own.
+        prefix = self.netns.prefix(name) if self.netns is not None else []
+        # A child's stdout (zenoh's own log lines among them) goes to stderr: stdout is the launcher's summary.
         self.children[name] = subprocess.Popen(
-            [*CHILD, *argv], stdin=subprocess.DEVNULL, start_new_session=True, env=env
+            [*prefix, *CHILD, *argv], stdin=subprocess.DEVNULL, stdout=sys.stderr, start_new_session=True, env=env
         )
 
+    @property
+    def zenoh(self) -> ZenohOptions:
+        """The launcher's own client options (its monitor), identity `launcher`."""
+        connect = self.connect or (self.endpoint,)
+        return ZenohOptions(
+            "client", connect, fleet=self.fleet, profile=self.profile, certs=self.certs, identity="launcher"
+        )
+
+    @property
+    def _profile(self) -> list[str]:
+        return ["--profile", self.profile, *(["--certs", self.certs] if self.certs else [])]
+
     def start(self) -> str:
-        """Start the router, the recorder, the world and every robot; returns the router's endpoint."""
-        self.endpoint = self.listen or f"tcp/127.0.0.1:{free_port()}"
-        self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet])
+        """Start the router (unless routers were given), the recorder, the world and every robot; returns the
+        endpoint the clients connect to."""
+        if self.netns is not None:
+            self.netns.create(["router", "recorder", "world", *self.scenario.ids])
+            self.endpoint = f"tcp/{self.netns.address('router')}:{free_port()}"
+            self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet, *self._profile])
+        elif self.connect:
+            self.endpoint = self.connect[0]
+        else:
+            scheme = "tls" if self.profile == "secure" else "tcp"
+            self.endpoint = self.listen or f"{scheme}/127.0.0.1:{free_port()}"
+            self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet, *self._profile])
         self._spawn_recorder(self.out)
         channel = [spec for spec, f in zip(self.fault_specs, self._fault_plan(), strict=True) if f.is_channel]
         world = ["world", "--clock", self.clock, *self._client, "--await", "recorder"]
@@ -104,7 +135,8 @@ class Launch:
     @property
     def _client(self) -> list[str]:
         """Every process but the router is a client of it: a star, whoever of them is lost."""
-        return ["--mode", "client", "--connect", self.endpoint]
+        connect = [a for e in (self.connect or (self.endpoint,)) for a in ("--connect", e)]
+        return ["--mode", "client", *connect, *self._profile]
 
     def _spawn_recorder(self, out: Path) -> None:
         recorder = ["record", "--out", str(out), "--clock", self.clock, *self._client]
@@ -151,7 +183,7 @@ class Launch:
                 while pending and pending[0].at <= t:
                     fault = pending.pop(0)
                     self._inject(fault, monitor)
-                    if fault.kind == "freeze":
+                    if fault.kind in ("freeze", "link-down"):
                         resume.append((fault.at + fault.hold, fault))
                     elif fault.kind == "world-loss" and fault.hold:
                         wall_resume.append((time.monotonic() + fault.hold, fault))
@@ -163,8 +195,12 @@ class Launch:
                 for due, fault in list(resume):
                     if due <= t:
                         resume.remove((due, fault))
-                        self._signal(fault.robot, signal.SIGCONT)
-                        monitor.event("fault", fault.robot, f"freeze over: SIGCONT after {fault.hold:g} s")
+                        if fault.kind == "link-down" and self.netns is not None:
+                            self.netns.set_link(fault.robot, up=True)
+                            monitor.event("fault", fault.robot, f"link up again after {fault.hold:g} s")
+                        else:
+                            self._signal(fault.robot, signal.SIGCONT)
+                            monitor.event("fault", fault.robot, f"freeze over: SIGCONT after {fault.hold:g} s")
             time.sleep(poll)
 
     def _signal(self, name: str, sig: signal.Signals) -> None:
@@ -193,6 +229,8 @@ class Launch:
                 self._spawn_recorder(segment_path(self.out, self.segments))
         elif fault.kind == "freeze":
             self._signal(target, signal.SIGSTOP)
+        elif fault.kind == "link-down" and self.netns is not None:
+            self.netns.set_link(target, up=False)
         monitor.event("fault", target if fault.kind not in ("world-loss", "recorder-loss") else "", fault.describe())
 
     def stop(self) -> None:
@@ -239,9 +277,9 @@ class Monitor(threading.Thread):
     """The launcher's view of the bus: simulated time, robots alive, modes and the current reference from
     the ground truth; optionally a live status line; and the channel for the launcher's own fault events."""
 
-    def __init__(self, endpoint: str, scenario: Scenario, fleet: str, show: bool) -> None:
+    def __init__(self, options: ZenohOptions, scenario: Scenario, show: bool) -> None:
         super().__init__(name="monitor", daemon=True)
-        self.endpoint, self.scenario, self.fleet, self.show = endpoint, scenario, fleet, show
+        self.options, self.scenario, self.show = options, scenario, show
         self.latest: bytes | None = None
         self.t = -1.0
         self.reference = ""
@@ -258,7 +296,7 @@ class Monitor(threading.Thread):
         from formation.protocol.messages import Event
         from formation.protocol.wire import decode_truth, encode_event, encode_stamp
 
-        options = ZenohOptions("client", connect=(self.endpoint,), fleet=self.fleet)
+        options = self.options
         keys = options.keys
         priorities = self.scenario.priorities
         total = self.scenario.run.ticks * self.scenario.run.dt
@@ -301,15 +339,17 @@ def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tup
     """Run everything to the end; returns the exit code and the summary (None if there is no log)."""
     monitor = None
     try:
-        endpoint = launch.start()
+        launch.start()
         if launch.progress or launch.scenario.process_faults:
-            monitor = Monitor(endpoint, launch.scenario, launch.fleet, launch.progress)
+            monitor = Monitor(launch.zenoh, launch.scenario, launch.progress)
             monitor.start()
         finished = launch.wait(monitor)
     finally:
         if monitor is not None:
             monitor.close()
         launch.stop()
+        if launch.netns is not None:
+            launch.netns.close()
     summary = None
     if launch.out.exists():
         try:

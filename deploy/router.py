@@ -18,13 +18,22 @@ POLL = 0.1
 """Seconds between looks at the stop flag."""
 
 
-def run_router(options: ZenohOptions, name: str = "router") -> int:
-    """Route until SIGINT or SIGTERM; the exit code is then main()'s (130), like every interrupted command."""
-    with open_session(options.config()) as session:
+def run_router(options: ZenohOptions, name: str, listen: str) -> int:
+    """Route until SIGINT or SIGTERM (main() then exits 130); `listen` is the endpoint unless --listen gives one.
+
+    In the secure profile the router holds the fleet's access rules (protocol.security.access_control):
+    zenoh enforces them only on the node that has them, which is why every other process is its client.
+    """
+    import zenoh
+
+    # RUST_LOG chooses what zenoh logs to stderr; the denials of the access rules are at trace (docs/deployment.md).
+    zenoh.init_log_from_env_or("error")
+    endpoints = options.endpoints(options.listen, [listen])
+    with open_session(options.config(listen=endpoints)) as session:
         token = session.liveliness().declare_token(options.keys.service(name))
         info = serve_info(session, options.keys, ProcessInfo.here(name, "router"))
         if sys.stderr.isatty():  # by hand, say where; under `formation run`, stay quiet like the other children
-            report(f"router {name}: listening on {', '.join(options.listen)}")
+            report(f"router {name}: listening on {', '.join(endpoints)}")
         try:
             while not STOP:
                 time.sleep(POLL)

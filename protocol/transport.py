@@ -23,6 +23,7 @@ import zenoh
 
 from formation.protocol.errors import ScenarioError, TransportError
 from formation.protocol.keys import FleetKeys
+from formation.protocol.security import PROFILES, access_control, load_identity, robots_of
 from formation.protocol.stop import STOP
 from formation.protocol.wire import encode_map
 
@@ -30,9 +31,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 SERVICES = ("recorder",)
-CLIENT_CONNECT_TIMEOUT = 30.0
-"""Seconds a client keeps trying to reach the process it connects to (the world, a router) when it starts."""
 """Processes other than robots and the world that a process may wait for (`--await`)."""
+CLIENT_CONNECT_TIMEOUT = 30.0
+"""Seconds a client keeps trying to reach the process it connects to (a router) when it starts."""
 
 
 def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
@@ -44,6 +45,14 @@ def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (flags override it)")
     group.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="zenoh config entry, VALUE in JSON5")
     add_fleet_flag(group)
+    add_profile_flags(group)
+
+
+def add_profile_flags(group: Any) -> None:
+    group.add_argument(
+        "--profile", choices=PROFILES, default="local", help="local (default), hosts, or secure: mutual TLS and ACL"
+    )
+    group.add_argument("--certs", metavar="DIR", help="certificate directory of the secure profile (formation certs)")
 
 
 def add_fleet_flag(group: Any) -> None:
@@ -61,9 +70,14 @@ class ZenohOptions:
     entries: tuple[str, ...] = ()
     """`--cfg KEY:VALUE` settings, applied last."""
     fleet: str = "default"
+    profile: str = "local"
+    certs: str | None = None
+    """The certificate directory (secure profile)."""
+    identity: str = ""
+    """Whose certificate this process presents: a robot id, world, recorder, router or launcher."""
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
+    def from_args(cls, args: argparse.Namespace, identity: str = "") -> ZenohOptions:
         return cls(
             args.mode,
             tuple(args.connect or ()),
@@ -71,7 +85,41 @@ class ZenohOptions:
             args.config,
             tuple(args.cfg or ()),
             args.fleet or "default",
+            args.profile,
+            args.certs,
+            identity,
         )
+
+    @property
+    def secure(self) -> bool:
+        return self.profile == "secure"
+
+    @property
+    def scheme(self) -> str:
+        """The link protocol of this profile's endpoints."""
+        return "tls" if self.secure else "tcp"
+
+    def endpoints(self, given: Iterable[str], default: Iterable[str]) -> list[str]:
+        """The endpoints given, or the defaults in this profile's scheme; a secure process speaks only tls."""
+        if given:
+            chosen = list(given)
+            if self.secure and (bad := [e for e in chosen if not e.startswith("tls/")]):
+                raise ScenarioError("--connect/--listen", bad[0], "the secure profile speaks only tls/ endpoints")
+            return chosen
+        return [f"{self.scheme}/{e.split('/', 1)[1]}" for e in default]
+
+    def security_entries(self) -> list[tuple[str, str]]:
+        """Mutual TLS with this process's certificate and, for a router, the fleet's access rules."""
+        if not self.secure:
+            return []
+        if not self.certs:
+            raise ScenarioError("--certs", "", "the secure profile needs --certs DIR (formation certs)")
+        identity = load_identity(self.certs, self.identity)
+        entries = identity.tls_entries()
+        if self.mode == "router":
+            rules = access_control(self.fleet, robots_of(self.certs), sorted({"router", self.identity}))
+            entries.append(("access_control", json.dumps(rules)))
+        return entries
 
     @property
     def keys(self) -> FleetKeys:
@@ -89,8 +137,9 @@ class ZenohOptions:
         entries: list[tuple[str, str]] = [
             ("mode", json.dumps(self.mode)),
             ("scouting/multicast/enabled", "false"),
-            ("connect/endpoints", json.dumps(list(self.connect or connect))),
-            ("listen/endpoints", json.dumps(list(self.listen or listen) if self.mode != "client" else [])),
+            ("connect/endpoints", json.dumps(self.endpoints(self.connect, connect))),
+            ("listen/endpoints", json.dumps(self.endpoints(self.listen, listen) if self.mode != "client" else [])),
+            *self.security_entries(),
         ]
         if self.mode == "client":
             # A client's open() fails at once when nothing listens yet; processes start in any order.

@@ -53,7 +53,8 @@ class Fleet:
 
     def spawn(self, *argv: str, **popen: Any) -> subprocess.Popen[str]:
         """Any other program (a Dask scheduler, a router), killed at teardown like the rest."""
-        proc = subprocess.Popen(list(argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+        streams: dict[str, Any] = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True, **popen}
+        proc = subprocess.Popen(list(argv), **streams)
         self.started.append(proc)
         return proc
 

@@ -192,6 +192,13 @@ KINDS: dict[str, FaultKind] = {
         FaultKind("crash", PROCESS, needs_robot=True, summary="SIGKILL of the robot's process"),
         FaultKind("freeze", PROCESS, (FOR_ROBOT,), needs_robot=True, summary="SIGSTOP, then SIGCONT after for s"),
         FaultKind("restart", PROCESS, needs_robot=True, summary="start the robot's process again"),
+        FaultKind(
+            "link-down",
+            PROCESS,
+            (FOR_ROBOT,),
+            needs_robot=True,
+            summary="the robot's network link set down, up again after for s (formation run --netns)",
+        ),
         FaultKind("leader-loss", PROCESS, summary="SIGKILL of the current reference robot"),
         FaultKind(
             "world-loss",

@@ -59,7 +59,7 @@ LOCAL = ".world"
 TICK = b"tick"
 """The payload of the wake-up that says a realtime deadline has come."""
 BLOCKING: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-"""How the world publishes: nothing it says is dropped under load, and nothing waits for a batch."""
+"""How the world publishes the ground truth and events: nothing is dropped under load, nothing waits for a batch."""
 END_FLUSH = 3.0
 """Seconds the world waits, after its end notices, for the robots to leave (bounded: one may be frozen)."""
 TIMING_EVERY = 100
@@ -183,6 +183,9 @@ class World:
             self.rejoin(cmd.id)
         elif cmd.tick < self.tick:
             self.stats.late_commands += 1
+            if cmd.tick == self.tick - 1:
+                # A failed robot answering again is a tick behind: in lockstep the world no longer waits for it.
+                self.rejoin(cmd.id)
         held = self.commands.get(cmd.id)
         if held is None or cmd.tick > held.tick:
             self.commands[cmd.id] = cmd

@@ -105,6 +105,7 @@ PLAN = [
     "crash robot=A at=50",
     "freeze robot=B at=3 for=2",
     "restart robot=A at=60",
+    "link-down robot=B at=4 for=3",
     "leader-loss at=20",
     "world-loss at=10 for=5",
     "recorder-loss at=30",

@@ -1,6 +1,6 @@
 """A whole fleet as OS processes: `formation run` of a scenario, its rate, and each process's peak memory.
 
-    python bench/distributed.py [SCENARIO] [--clock lockstep|realtime] [--duration S] [--set KEY=VALUE ...]
+    python bench/processes.py [SCENARIO] [--clock lockstep|realtime] [--duration S] [--set KEY=VALUE ...]
 
 Runs `formation run` (one process per robot, a world, a recorder and a router) and, while it runs, reads every one
 of its processes' peak resident set size (VmHWM in /proc/<pid>/status, the kernel's own high-water mark).

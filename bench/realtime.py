@@ -1,13 +1,14 @@
 """Realtime clock: wall time against simulated time, latency and missed ticks, and this machine's own timer jitter.
 
-    python bench/realtime.py [--duration 30]
+    python bench/realtime.py [SCENARIO] [--duration 30] [--set KEY=VALUE ...]
 
-Runs `formation run column.toml --clock realtime` and, in the same run, a bare Python loop that only
-sleeps to the same 10 ms tick deadlines (nothing else: the ceiling of any Python realtime loop here).
-A world tick handled more than dt late makes the robots miss it, so the bare loop's fraction of
-deadlines overshot by more than dt is what the runtime's missed-tick fraction should be compared with.
-From the run's log it also counts the robot answers slower than one tick and the world's own stalls and
-catch-up bursts (the spacing of its ground-truth samples), which tell where missed ticks come from.
+Runs `formation run SCENARIO --clock realtime` (default: the column, dt = 10 ms) and, in the same run, a
+bare Python loop that only sleeps to the same tick deadlines (nothing else: the ceiling of any Python
+realtime loop here). The world starts a tick late when it is itself late by more than OVERRUN_SLACK dt
+(an overrun, world.model.Pacer); it then restarts its schedule instead of firing a burst of catch-up
+ticks. The bare loop's deadlines overshot by the same margin are the ceiling for overruns: the target is
+overruns / overshoots <= 1.5, and no robot-tick missed while the world was on time. From the run's log it
+also counts the robot answers slower than one tick and the spacing of the world's ground-truth samples.
 """
 
 from __future__ import annotations
@@ -53,15 +54,18 @@ def where_ticks_go(log: Path, dt: float) -> tuple[dict[str, int], np.ndarray]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scenario", nargs="?", default="column")
     parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--set", action="append", default=[], help="scenario override")
     args = parser.parse_args()
-    from formation.deploy.scenario import bundled
+    from formation.world.model import OVERRUN_SLACK
 
+    sets = [a for item in args.set for a in ("--set", item)]
     with tempfile.TemporaryDirectory() as tmp:
         done = subprocess.run(
             [
-                sys.executable, "-m", "formation.deploy.cli", "run", str(bundled("column")), "--clock", "realtime",
-                "--json", "--quiet", "--set", f"run.duration={args.duration}", "--out", f"{tmp}/rt.mcap",
+                sys.executable, "-m", "formation.deploy.cli", "run", args.scenario, "--clock", "realtime",
+                "--json", "--quiet", "--set", f"run.duration={args.duration}", "--out", f"{tmp}/rt.mcap", *sets,
             ],
             check=True, capture_output=True, text=True,
         )  # fmt: skip
@@ -70,12 +74,14 @@ def main() -> int:
     robot_ticks = doc["ticks"] * len(doc["robots"])
     late = bare_timer(args.duration, doc["dt"])
     lateness = percentiles(late)
-    print(f"formation run --clock realtime, column, {args.duration:g} s simulated:")
+    print(f"formation run --clock realtime, {args.scenario}, {args.duration:g} s simulated, dt {doc['dt']:g} s:")
     print(f"  wall time {doc['wall_time']:.3f} s ({100 * (doc['wall_time'] / args.duration - 1):+.2f} %)")
     p50, p99 = doc["latency"]["p50"] * 1e3, doc["latency"]["p99"] * 1e3
     print(f"  latency observation -> command: p50 {p50:.2f} ms, p99 {p99:.2f} ms")
     missed = doc["missed_ticks"]
-    print(f"  missed robot-ticks {missed} of {robot_ticks} ({100 * missed / robot_ticks:.1f} %)")
+    print(f"  missed robot-ticks {missed} of {robot_ticks} ({100 * missed / robot_ticks:.2f} %)")
+    print(f"  of them while the world was on time: {doc['missed_on_time']} (target 0)")
+    print(f"  world overruns (a tick started > {OVERRUN_SLACK:g} dt late): {doc['overruns']} of {doc['ticks']}")
     print(f"  contacts {doc['contacts']}, converged {doc['converged']}")
     per_robot = ", ".join(f"{rid} {n}" for rid, n in slow.items())
     print(f"  from the log: robot answers slower than one tick: {per_robot} (of {doc['ticks']} ticks each)")
@@ -83,11 +89,14 @@ def main() -> int:
         f"  world tick spacing: max {spacing.max() * 1e3:.0f} ms, {int((spacing > 1.5 * doc['dt']).sum())} stalls over "
         f"1.5 dt, {int((spacing < 0.5 * doc['dt']).sum())} catch-up intervals under 0.5 dt"
     )
-    print("bare 10 ms sleep loop, same machine, same length, alone:")
+    overshoots = int(np.sum(late > OVERRUN_SLACK * doc["dt"]))
+    print(f"bare {doc['dt'] * 1e3:g} ms sleep loop, same machine, same length, alone:")
     print(
         f"  lateness p50 {lateness['p50'] * 1e3:.2f} ms, p99 {lateness['p99'] * 1e3:.2f} ms, "
-        f"max {late.max() * 1e3:.1f} ms; deadlines overshot by more than dt: {100 * np.mean(late > doc['dt']):.1f} %"
+        f"max {late.max() * 1e3:.1f} ms; deadlines overshot by more than {OVERRUN_SLACK:g} dt: {overshoots}"
     )
+    ratio = doc["overruns"] / max(overshoots, 1)  # 0 overshoots counts as 1
+    print(f"overruns / bare overshoots: {doc['overruns']} / {overshoots} = {ratio:.2f} (target <= 1.5)")
     return 0
 
 

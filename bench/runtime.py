@@ -1,37 +1,56 @@
-"""Lockstep ticks/s of `formation run` on the column scenario, against the transport's ceiling.
+"""Lockstep ticks/s of `formation run` at n = 3, 10 and 30 robots, against the transport's ceiling.
 
-    python bench/runtime.py [--duration 60] [--repeat 3]
+    python bench/runtime.py [--robots 3 10 30] [--ticks 3000] [--repeat 3]
 
-The ceiling is a bare Zenoh lockstep loop measured in the same run with the same processes and the
-same message pattern: a hub publishes one sample per robot and one ground-truth sample per tick, each
-robot process answers with two samples, a recorder process writes every sample to MCAP, and the hub
-waits for all answers before the next tick. Payload sizes match the real messages; there is no
-control, physics or message codec. It uses the same wake-up mechanisms as the runtime (FIFO receivers
-in hub and robots, a polled FIFO in the recorder).
+n = 3 is the bundled column; n = 10 and 30 are wedges written by `formation scenario` (seed 1). The ceiling
+is a bare Zenoh lockstep loop measured in the same run with the same processes and the same message
+pattern and topology: a router process, and as its clients a hub that publishes one sample per robot and
+one ground-truth sample per tick, one process per robot that answers with two samples (pose and command),
+and a recorder process that writes every sample to MCAP; the hub waits for all answers before the next
+tick. The payload sizes are the mean sizes of those messages in the real run's own log. There is no
+control, physics or message codec. It uses the same wake-up mechanisms as the runtime (FIFO receivers in
+hub and robots, a polled FIFO in the recorder).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-OBS, POSE, CMD, TRUTH = 330, 140, 68, 245
-"""Payload bytes of the column run's messages (3 robots), measured from a log."""
+
+@dataclass(frozen=True)
+class Sizes:
+    """Mean payload bytes of one tick's messages, from a run's log."""
+
+    obs: int
+    pose: int
+    cmd: int
+    truth: int
 
 
-def _cfg(listen: str | None = None, connect: str | None = None) -> Any:
-    from formation.protocol.transport import LOOPBACK_ANY_PORT, ZenohOptions
+def _cfg(connect: str | None = None, listen: str | None = None, mode: str = "client") -> Any:
+    from formation.protocol.transport import ZenohOptions
 
-    return ZenohOptions(listen=(listen or LOOPBACK_ANY_PORT,), connect=(connect,) if connect else ()).config()
+    return ZenohOptions(mode=mode, listen=(listen,) if listen else (), connect=(connect,) if connect else ()).config()
 
 
-def robot(endpoint: str, rid: str) -> None:
+def router(endpoint: str) -> None:
+    import zenoh
+
+    with zenoh.open(_cfg(listen=endpoint, mode="router")):
+        while True:
+            time.sleep(1.0)
+
+
+def robot(endpoint: str, rid: str, pose_size: int, cmd_size: int) -> None:
     import zenoh
 
     with zenoh.open(_cfg(connect=endpoint)) as s:
@@ -43,7 +62,7 @@ def robot(endpoint: str, rid: str) -> None:
 
         await_tokens(s, {"bare/service/recorder"}, 30.0, rid)
         token = s.liveliness().declare_token(f"bare/alive/{rid}")
-        pose_bytes, cmd_bytes = b"p" * POSE, b"c" * CMD
+        pose_bytes, cmd_bytes = b"p" * pose_size, b"c" * cmd_size
         while True:
             sample = inbox.recv()
             if str(sample.key_expr).endswith("/end"):
@@ -57,10 +76,11 @@ def recorder(endpoint: str, out: str) -> None:
     import zenoh
 
     from formation.analysis.log import LogWriter
+    from formation.deploy.record import FIFO
 
     writer = LogWriter(Path(out))
     with zenoh.open(_cfg(connect=endpoint)) as s:
-        sub = s.declare_subscriber("bare/**", zenoh.handlers.FifoChannel(1 << 18))
+        sub = s.declare_subscriber("bare/**", zenoh.handlers.FifoChannel(FIFO))
         token = s.liveliness().declare_token("bare/service/recorder")
         while True:
             sample = sub.try_recv()
@@ -77,37 +97,49 @@ def recorder(endpoint: str, out: str) -> None:
     writer.finish()
 
 
-def hub(n: int, ticks: int) -> float:
+def hub(n: int, ticks: int, sizes: Sizes) -> float:
     import zenoh
 
     from formation.protocol.transport import await_tokens, free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ids = [f"r{i}" for i in range(n)]
-    with tempfile.TemporaryDirectory() as tmp, zenoh.open(_cfg(listen=endpoint)) as s:
-        inbox = s.declare_subscriber("bare/robot/**", zenoh.handlers.FifoChannel(1 << 16))
-        me = [sys.executable, __file__]
-        procs = [subprocess.Popen([*me, "recorder", endpoint, f"{tmp}/bare.mcap"])]
-        procs += [subprocess.Popen([*me, "robot", endpoint, rid]) for rid in ids]
+    me = [sys.executable, __file__]
+    with tempfile.TemporaryDirectory() as tmp:
+        procs = [subprocess.Popen([*me, "router", endpoint])]
         try:
-            await_tokens(s, {f"bare/alive/{rid}" for rid in ids} | {"bare/service/recorder"}, 30.0, "hub")
-            block = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-            obs = [s.declare_publisher(f"bare/world/{rid}/obs", **block) for rid in ids]
-            truth = s.declare_publisher("bare/world/truth", **block)
-            obs_bytes, truth_bytes = b"o" * OBS, b"t" * TRUTH
-            started = time.perf_counter()
-            for _ in range(ticks):
-                for pub in obs:
-                    pub.put(obs_bytes)
-                for _ in range(2 * n):
-                    inbox.recv()
-                truth.put(truth_bytes)
-            elapsed = time.perf_counter() - started
-            s.put("bare/event/end", b"")
-            for rid in ids:
-                s.put(f"bare/world/{rid}/end", b"")
-            for p in procs:
-                p.wait(30)
+            for _ in range(300):  # the router listens within a second or so
+                try:
+                    s = zenoh.open(_cfg(connect=endpoint))
+                    break
+                except Exception:
+                    time.sleep(0.1)
+            else:
+                raise RuntimeError("the bare router never listened")
+            with s:
+                inbox = s.declare_subscriber("bare/robot/**", zenoh.handlers.FifoChannel(1 << 16))
+                procs.append(subprocess.Popen([*me, "recorder", endpoint, f"{tmp}/bare.mcap"]))
+                procs += [
+                    subprocess.Popen([*me, "robot", endpoint, rid, str(sizes.pose), str(sizes.cmd)]) for rid in ids
+                ]
+                await_tokens(s, {f"bare/alive/{rid}" for rid in ids} | {"bare/service/recorder"}, 60.0, "hub")
+                block = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+                obs = [s.declare_publisher(f"bare/world/{rid}/obs", **block) for rid in ids]
+                truth = s.declare_publisher("bare/world/truth", **block)
+                obs_bytes, truth_bytes = b"o" * sizes.obs, b"t" * sizes.truth
+                started = time.perf_counter()
+                for _ in range(ticks):
+                    for pub in obs:
+                        pub.put(obs_bytes)
+                    for _ in range(2 * n):
+                        inbox.recv()
+                    truth.put(truth_bytes)
+                elapsed = time.perf_counter() - started
+                s.put("bare/event/end", b"")
+                for rid in ids:
+                    s.put(f"bare/world/{rid}/end", b"")
+                for p in procs[1:]:
+                    p.wait(60)
         finally:
             for p in procs:
                 if p.poll() is None:
@@ -116,47 +148,84 @@ def hub(n: int, ticks: int) -> float:
     return ticks / elapsed
 
 
-def runtime(duration: float) -> tuple[float, float]:
-    """(ticks/s of the world's loop, end-to-end seconds) of `formation run column.toml` in lockstep."""
+def scenario_file(n: int, tmp: str) -> Path:
+    """The bundled column for n = 3; otherwise a generated wedge of n robots."""
+    from formation.deploy.generate import FleetSpec, scenario_toml
     from formation.deploy.scenario import bundled
 
+    if n == 3:
+        return bundled("column")
+    path = Path(tmp) / f"wedge{n}.toml"
+    path.write_text(scenario_toml(FleetSpec("wedge", n, 20.0, seed=1, range=150.0)))
+    return path
+
+
+def log_sizes(log: Path) -> Sizes:
+    from mcap.reader import make_reader
+
+    seen: dict[str, list[int]] = {"obs": [], "pose": [], "cmd": [], "truth": []}
+    with open(log, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            kind = channel.topic.rsplit("/", 1)[-1]
+            if kind in seen:
+                seen[kind].append(len(message.data))
+    return Sizes(*(round(statistics.fmean(seen[k])) for k in ("obs", "pose", "cmd", "truth")))
+
+
+def runtime(path: Path, ticks: int) -> tuple[float, float, Sizes]:
+    """(ticks/s of the world's loop, end-to-end seconds, message sizes) of `formation run` in lockstep."""
+    from formation.deploy.scenario import load_scenario
+
+    duration = ticks * load_scenario(path).run.dt
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
         done = subprocess.run(
             [
-                sys.executable, "-m", "formation.deploy.cli", "run", str(bundled("column")), "--json", "--quiet",
-                "--out", f"{tmp}/run.mcap", "--set", f"run.duration={duration}",
+                sys.executable, "-m", "formation.deploy.cli", "run", str(path), "--json", "--quiet",
+                "--out", f"{tmp}/run.mcap", "--set", f"run.duration={duration!r}",
             ],
             check=True, capture_output=True, text=True,
         )  # fmt: skip
         total = time.perf_counter() - started
+        sizes = log_sizes(Path(tmp) / "run.mcap")
     doc = json.loads(done.stdout)
-    return doc["ticks"] / doc["wall_time"], total
+    return doc["ticks"] / doc["wall_time"], total, sizes
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per run (dt = 0.01)")
+    parser.add_argument("--robots", type=int, nargs="+", default=[3, 10, 30])
+    parser.add_argument("--ticks", type=int, default=3000, help="lockstep ticks per run")
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
-    ticks = round(args.duration / 0.01)
-    rates, ceilings = [], []
-    for _ in range(args.repeat):
-        rate, total = runtime(args.duration)
-        rates.append(rate)
-        ceilings.append(hub(3, ticks))
-        print(f"run {rate:8.0f} ticks/s ({total:.1f} s end to end)   bare {ceilings[-1]:8.0f} ticks/s", flush=True)
-    best, ceiling = max(rates), max(ceilings)
-    print(f"formation run, lockstep, column (3 robots): {best:.0f} ticks/s (best of {args.repeat})")
-    print(f"bare Zenoh lockstep loop, same processes and messages: {ceiling:.0f} ticks/s")
-    print(f"ratio {best / ceiling:.2f} (target >= 0.8)")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.robots:
+            path = scenario_file(n, tmp)
+            rates, ceilings = [], []
+            for _ in range(args.repeat):
+                rate, total, sizes = runtime(path, args.ticks)
+                rates.append(rate)
+                ceilings.append(hub(n, args.ticks, sizes))
+                print(
+                    f"n={n:3d}  run {rate:7.0f} ticks/s ({total:.1f} s end to end)   bare {ceilings[-1]:7.0f} ticks/s"
+                    f"   (obs {sizes.obs} B, pose {sizes.pose} B, cmd {sizes.cmd} B, truth {sizes.truth} B)",
+                    flush=True,
+                )
+            rows.append((n, max(rates), max(ceilings)))
+    print(f"lockstep, best of {args.repeat}, {args.ticks} ticks (target: ratio >= 0.8 at each n)")
+    print("    n   formation run   bare Zenoh loop   ratio")
+    for n, best, ceiling in rows:
+        print(f"  {n:3d}   {best:9.0f}/s   {ceiling:11.0f}/s     {best / ceiling:.2f}")
     return 0
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "robot":
-        robot(sys.argv[2], sys.argv[3])
+        robot(sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]))
     elif len(sys.argv) > 1 and sys.argv[1] == "recorder":
         recorder(sys.argv[2], sys.argv[3])
+    elif len(sys.argv) > 1 and sys.argv[1] == "router":
+        router(sys.argv[2])
     else:
         sys.exit(main())

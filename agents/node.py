@@ -18,6 +18,7 @@ from formation.protocol.errors import DecodeError, Interrupted
 from formation.protocol.messages import Command, Event, Observation
 from formation.protocol.stop import STOP
 from formation.protocol.transport import (
+    BLOCKING,
     DEFAULT_ENDPOINT,
     LOOPBACK_ANY_PORT,
     ProcessInfo,
@@ -61,9 +62,8 @@ class WorldWatchdog(threading.Thread):
             self._event("world_silent", last.t, f"no observation for {self.timeout:g} s: commanding v = 0")
 
     def _event(self, kind: str, t: float, detail: str) -> None:
-        self.session.put(
-            self.keys.event(kind, self.rid), encode_event(Event(kind, t, self.rid, detail)), attachment=encode_stamp(t)
-        )
+        event = encode_event(Event(kind, t, self.rid, detail))
+        self.session.put(self.keys.event(kind, self.rid), event, attachment=encode_stamp(t), **BLOCKING)
 
     def close(self) -> None:
         self.stopping.set()
@@ -88,9 +88,8 @@ def run_agent(cfg: AgentConfig, options: AgentOptions) -> int:
     with open_session(options.zenoh.config(listen=[LOOPBACK_ANY_PORT], connect=[DEFAULT_ENDPOINT])) as session:
         # One FIFO carries both the observations and the end notice, so the loop blocks in one place.
         inbox = session.declare_subscriber(f"{keys.prefix}/world/{rid}/*", zenoh.handlers.FifoChannel(4096))
-        blocking: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-        pose_pub = session.declare_publisher(keys.pose(rid), **blocking)
-        cmd_pub = session.declare_publisher(keys.cmd(rid), **blocking)
+        pose_pub = session.declare_publisher(keys.pose(rid), **BLOCKING)
+        cmd_pub = session.declare_publisher(keys.cmd(rid), **BLOCKING)
         info = serve_info(session, keys, ProcessInfo.here(rid, "agent"))
         try:
             await_tokens(session, {keys.service(name) for name in options.await_services}, options.start_timeout, rid)
@@ -127,7 +126,7 @@ def run_agent(cfg: AgentConfig, options: AgentOptions) -> int:
                     stamp = encode_stamp(obs.t)
                     pose_pub.put(encode_broadcast(out.broadcast), attachment=stamp)
                     for event in out.events:
-                        session.put(keys.event(event.kind, rid), encode_event(event), attachment=stamp)
+                        session.put(keys.event(event.kind, rid), encode_event(event), attachment=stamp, **BLOCKING)
                     # The command goes last: in lockstep the world moves on once it has it.
                     cmd_pub.put(encode_command(out.command), attachment=stamp)
             token.undeclare()

@@ -29,7 +29,7 @@ from formation.deploy.netns import Namespaces
 from formation.deploy.record import END_LIMIT
 from formation.deploy.scenario import Scenario
 from formation.protocol.stop import PARENT_ENV, STOP
-from formation.protocol.transport import ZenohOptions, free_port, open_session
+from formation.protocol.transport import BLOCKING, ZenohOptions, free_port, open_session
 from formation.world.faults import Fault
 
 WORLD_LOSS_GRACE = 5.0
@@ -310,7 +310,7 @@ class Monitor(threading.Thread):
                 while self.outbox:
                     kind, robot, detail = self.outbox.pop(0)
                     e = Event(kind, max(self.t, 0.0), robot, detail)
-                    session.put(keys.event(kind, robot), encode_event(e), attachment=encode_stamp(e.t))
+                    session.put(keys.event(kind, robot), encode_event(e), attachment=encode_stamp(e.t), **BLOCKING)
                 if self.latest is None:
                     continue
                 try:

@@ -32,6 +32,9 @@ LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 SERVICES = ("recorder",)
 """Processes other than robots and the world that a process may wait for (`--await`)."""
+BLOCKING: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+"""How every process publishes what it must not lose (commands, poses, observations, truth, events): never
+dropped under load (a put's default drops when the queue is busy), and never waiting for a batch."""
 CLIENT_CONNECT_TIMEOUT = 30.0
 """Seconds a client keeps trying to reach the process it connects to (a router) when it starts."""
 

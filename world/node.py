@@ -28,6 +28,7 @@ from formation.protocol.keys import FleetKeys
 from formation.protocol.messages import Broadcast, Command, Event, Truth
 from formation.protocol.stop import STOP
 from formation.protocol.transport import (
+    BLOCKING,
     DEFAULT_ENDPOINT,
     ProcessInfo,
     ZenohOptions,
@@ -58,8 +59,6 @@ LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
 TICK = b"tick"
 """The payload of the wake-up that says a realtime deadline has come."""
-BLOCKING: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-"""How the world publishes the ground truth and events: nothing is dropped under load, nothing waits for a batch."""
 END_FLUSH = 3.0
 """Seconds the world waits, after its end notices, for the robots to leave (bounded: one may be frozen)."""
 TIMING_EVERY = 100

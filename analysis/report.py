@@ -96,15 +96,27 @@ def proximity_entries(traj: Trajectory, params: MetricParams) -> list[dict[str, 
     return sorted(events, key=lambda e: (e["time"], e["kind"]))
 
 
+RUN_FIELDS = ("wall_time", "latency", "missed_ticks", "missed_on_time", "overruns", "late_commands")
+"""Summary fields that measure the run, not the motion: only these may differ between a lockstep run and its
+simulation."""
+
+
+def motion_fields(doc: dict[str, Any]) -> dict[str, Any]:
+    """A summary without RUN_FIELDS: what a lockstep run and `formation simulate` must agree on exactly."""
+    return {k: v for k, v in doc.items() if k not in RUN_FIELDS}
+
+
 def summary_from_log(
     scenario: Any, log: RunLog, window: tuple[float, float] | None = None, traj: Trajectory | None = None
 ) -> dict[str, Any]:
-    """The summary document of `formation simulate`, computed from a recording (plus the scenario); realtime
-    runs add the world's latency and missed-tick counts."""
+    """The summary document of `formation simulate`, computed from a recording (plus the scenario); a run of
+    processes adds the world's latency (observation published to command received), its robot-ticks run
+    without their command (missed_ticks; missed_on_time: of those, in ticks the world started on time), its
+    late starts (overruns, realtime) and the commands that came after their tick (late_commands)."""
     stats = log.stats or {}
     traj = traj if traj is not None else trajectory(log, scenario)
     doc = summary_document(scenario, traj, float(stats.get("wall_time", 0.0)), window)
-    if stats.get("clock") == "realtime":
+    if stats.get("clock") in ("lockstep", "realtime"):
         latency = stats.get("latency") or {}
         doc["latency"] = {"p50": latency.get("p50"), "p99": latency.get("p99")}
         doc["missed_ticks"] = int(stats.get("missed_ticks", 0))

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from formation.analysis.log import read_run
+from formation.analysis.report import motion_fields
 from formation.deploy.scenario import bundled, load_scenario
 from formation.deploy.simulate import simulate
 from formation.protocol.transport import free_port
@@ -45,7 +46,7 @@ def test_lockstep_run_under_channel_faults_is_the_simulation(fleet: Fleet, cli: 
     sim = cli("simulate", LINE, "--json", "--set", "run.duration=30", *faults, timeout=120)
     assert sim.returncode == 0, sim.stderr
     expected = json.loads(sim.stdout)
-    assert {k: v for k, v in doc.items() if k != "wall_time"} == {k: v for k, v in expected.items() if k != "wall_time"}
+    assert motion_fields(doc) == motion_fields(expected)
     assert doc["contacts"] == 0 and doc["converged"]
 
 

@@ -17,6 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from formation.analysis.log import NotALogError, read_run
+from formation.analysis.report import motion_fields
 from formation.deploy.launch import WORLD_LOSS_GRACE
 from formation.deploy.scenario import bundled
 from formation.protocol.errors import TransportError
@@ -64,8 +65,7 @@ def test_lockstep_run_is_the_simulation_summary_and_truth_byte_for_byte(fleet: F
     out, err = run.communicate(timeout=480)
     assert run.returncode == 0, err
     ran, simulated = json.loads(out), json.loads(sim.stdout)
-    del ran["wall_time"], simulated["wall_time"]
-    assert ran == simulated
+    assert motion_fields(ran) == motion_fields(simulated)
     ran_truth, sim_truth = truth_payloads(run_log), truth_payloads(sim_log)
     assert len(ran_truth) == ran["ticks"] == round(ran["duration"] / ran["dt"])
     assert ran_truth == sim_truth
@@ -319,8 +319,7 @@ def test_user_modules_named_like_the_layers_cannot_shadow_the_project(fleet: Fle
     assert not (shadow / "SHADOWED").exists()
     expected = json.loads(clean.stdout)
     for doc in (json.loads(shadowed.stdout), json.loads(out)):
-        del doc["wall_time"]
-        assert doc == {k: v for k, v in expected.items() if k != "wall_time"}
+        assert motion_fields(doc) == motion_fields(expected)
     assert fleet.pids() == []
 
 
@@ -391,7 +390,6 @@ def test_thirty_robot_processes_in_lockstep_are_the_simulation_byte_for_byte(
     out, err = run.communicate(timeout=600)
     assert run.returncode == 0, err
     ran, simulated = json.loads(out), json.loads(sim.stdout)
-    del ran["wall_time"], simulated["wall_time"]
-    assert ran == simulated and len(ran["robots"]) == 30
+    assert motion_fields(ran) == motion_fields(simulated) and len(ran["robots"]) == 30
     assert truth_payloads(run_log) == truth_payloads(sim_log)
     assert fleet.pids() == []

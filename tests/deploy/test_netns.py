@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from formation.analysis.log import read_run
+from formation.analysis.report import motion_fields
 from formation.deploy.scenario import bundled
 from tests.conftest import Cli, Fleet
 
@@ -53,8 +54,7 @@ def test_the_column_across_namespaces_is_the_loopback_run(fleet: Fleet, cli: Cli
     assert namespaces_left(str(run.pid % 100000)) == []
     simulated = cli("simulate", COLUMN, "--set", "run.duration=30", "--json")
     ran, reference = json.loads(out), json.loads(simulated.stdout)
-    del ran["wall_time"], reference["wall_time"]
-    assert ran == reference
+    assert motion_fields(ran) == motion_fields(reference)
 
 
 @needs_root

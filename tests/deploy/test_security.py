@@ -17,6 +17,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from formation.analysis.log import read_run
+from formation.analysis.report import motion_fields
 from formation.deploy.certs import write_certs
 from formation.deploy.scenario import bundled
 from formation.protocol.errors import TransportError
@@ -97,8 +98,7 @@ def test_a_secure_lockstep_run_is_the_local_run_byte_for_byte(
     local_out, local_err = local.communicate(timeout=300)
     assert local.returncode == 0, local_err
     ran, reference = json.loads(out), json.loads(local_out)
-    del ran["wall_time"], reference["wall_time"]
-    assert ran == reference
+    assert motion_fields(ran) == motion_fields(reference)
     assert truth_payloads(secure_log) == truth_payloads(local_log) and len(truth_payloads(secure_log)) == 1000
     assert fleet.pids() == []
 

@@ -17,9 +17,19 @@ from formation.deploy.scenario import bundled
 from tests.conftest import Cli, Fleet
 
 COLUMN = str(bundled("column"))
-needs_root = pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("ip") is None, reason="network namespaces need root and iproute2"
-)
+
+
+def _namespaces_available() -> bool:
+    """Root, iproute2, and a kernel or container that lets us make a namespace (not every CI machine does)."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        return False
+    probe = f"fmtest{os.getpid()}"
+    made = subprocess.run(["ip", "netns", "add", probe], capture_output=True).returncode == 0
+    subprocess.run(["ip", "netns", "delete", probe], capture_output=True)
+    return made
+
+
+needs_root = pytest.mark.skipif(not _namespaces_available(), reason="network namespaces need root and iproute2")
 
 
 def namespaces_left(tag: str) -> list[str]:

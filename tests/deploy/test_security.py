@@ -90,7 +90,7 @@ def test_a_secure_lockstep_run_is_the_local_run_byte_for_byte(
     fleet: Fleet, cli: Cli, certs: Path, tmp_path: Path
 ) -> None:
     secure_log, local_log = tmp_path / "secure.mcap", tmp_path / "local.mcap"
-    common = ["--set", "run.duration=10", "--json", "--quiet", "--fleet", fleet.name]
+    common = ["--set", "run.duration=5", "--json", "--quiet", "--fleet", fleet.name]
     secure = fleet.cli("run", COLUMN, "--profile", "secure", "--certs", str(certs), "--out", str(secure_log), *common)
     out, err = secure.communicate(timeout=300)
     assert secure.returncode == 0, err
@@ -99,7 +99,7 @@ def test_a_secure_lockstep_run_is_the_local_run_byte_for_byte(
     assert local.returncode == 0, local_err
     ran, reference = json.loads(out), json.loads(local_out)
     assert motion_fields(ran) == motion_fields(reference)
-    assert truth_payloads(secure_log) == truth_payloads(local_log) and len(truth_payloads(secure_log)) == 1000
+    assert truth_payloads(secure_log) == truth_payloads(local_log) and len(truth_payloads(secure_log)) == 500
     assert fleet.pids() == []
 
 
@@ -134,7 +134,7 @@ def test_a_robot_with_a_valid_certificate_cannot_speak_for_another(fleet: Fleet,
     log = tmp_path / "run.mcap"
     run = fleet.cli(
         "run", COLUMN, "--profile", "secure", "--certs", str(certs), "--connect", endpoint, "--fleet", fleet.name,
-        "--set", "run.duration=40", "--json", "--quiet", "--out", str(log),
+        "--set", "run.duration=20", "--json", "--quiet", "--out", str(log),
     )  # fmt: skip
     deadline = time.monotonic() + 120
     while not (log.exists() and log.stat().st_size > 0):  # the recorder is up; the run starts

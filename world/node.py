@@ -182,8 +182,9 @@ class World:
             self.rejoin(cmd.id)
         elif cmd.tick < self.tick:
             self.stats.late_commands += 1
-            if cmd.tick == self.tick - 1:
-                # A failed robot answering again is a tick behind: in lockstep the world no longer waits for it.
+            if self.tick - cmd.tick <= self.hold_ticks:
+                # A failed robot answering again is behind: in lockstep the world no longer waits for it, so its
+                # answers come a few ticks late; once rejoined it is waited for and catches up.
                 self.rejoin(cmd.id)
         held = self.commands.get(cmd.id)
         if held is None or cmd.tick > held.tick:

@@ -15,7 +15,10 @@ def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]
     n = len(points)
     if not math.isfinite(radius):
         return [[j for j in range(n) if j != i] for i in range(n)]
-    cell = max(radius, 1e-6)  # any cell at least the radius wide finds every pair in adjacent cells
+    # Any cell at least the radius wide finds every pair in adjacent cells; a hair wider (relative, and a few
+    # ulps of the coordinates), because a rounded distance can be `radius` while the exact gap is wider.
+    scale = max((abs(c) for p in points for c in p[:2]), default=0.0)
+    cell = max(radius, 1e-6) * (1.0 + 1e-9) + 4.0 * math.ulp(scale)
     grid: dict[tuple[int, int], list[int]] = {}
     keys = []
     for i, p in enumerate(points):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from formation.protocol.spatial import pairs_within, within
@@ -13,6 +13,7 @@ points = st.lists(st.tuples(st.floats(-200, 200), st.floats(-200, 200)), max_siz
 
 
 @given(points, st.floats(0.0, 150.0))
+@example([(1.0, 0.0), (-3.143688294689588e-76, 0.0)], 1.0)  # rounded distance exactly the radius, cells 2 apart
 def test_within_is_the_brute_force_answer(pts: list[tuple[float, float]], radius: float) -> None:
     expected = [[j for j, q in enumerate(pts) if j != i and math.dist(p, q) <= radius] for i, p in enumerate(pts)]
     assert within(pts, radius) == expected

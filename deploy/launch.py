@@ -110,15 +110,15 @@ class Launch:
     def start(self) -> str:
         """Start the router (unless routers were given), the recorder, the world and every robot; returns the
         endpoint the clients connect to."""
-        if self.netns is not None:
-            self.netns.create(["router", "recorder", "world", *self.scenario.ids])
-            self.endpoint = f"tcp/{self.netns.address('router')}:{free_port()}"
-            self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet, *self._profile])
-        elif self.connect:
+        if self.connect:
             self.endpoint = self.connect[0]
         else:
-            scheme = "tls" if self.profile == "secure" else "tcp"
-            self.endpoint = self.listen or f"{scheme}/127.0.0.1:{free_port()}"
+            if self.netns is not None:
+                self.netns.create(["router", "recorder", "world", *self.scenario.ids])
+                self.endpoint = f"tcp/{self.netns.address('router')}:{free_port()}"
+            else:
+                scheme = "tls" if self.profile == "secure" else "tcp"
+                self.endpoint = self.listen or f"{scheme}/127.0.0.1:{free_port()}"
             self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet, *self._profile])
         self._spawn_recorder(self.out)
         channel = [spec for spec, f in zip(self.fault_specs, self._fault_plan(), strict=True) if f.is_channel]

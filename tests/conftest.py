@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -24,6 +25,22 @@ def scenario(name: str, *overrides: str, controller: str | None = None) -> Scena
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261214)
+
+
+def wait_for_router(options: Any, timeout: float = 60.0) -> None:
+    """Until a client session with these ZenohOptions opens (a router started by the test listens)."""
+    from formation.protocol.errors import TransportError
+    from formation.protocol.transport import open_session
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with open_session(options.config()):
+                return
+        except TransportError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
 
 
 def _require_process_mark(request: pytest.FixtureRequest) -> None:

@@ -11,23 +11,10 @@ import pytest
 
 from formation.analysis.log import NotALogError, read_run
 from formation.deploy.scenario import bundled
-from formation.protocol.errors import TransportError
-from formation.protocol.transport import ZenohOptions, free_port, open_session
-from tests.conftest import Fleet
+from formation.protocol.transport import ZenohOptions, free_port
+from tests.conftest import Fleet, wait_for_router
 
 COLUMN = str(bundled("column"))
-
-
-def _wait_for_router(endpoint: str) -> None:
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            with open_session(ZenohOptions("client", (endpoint,)).config()):
-                return
-        except TransportError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
 
 
 def _under_way(log: Path) -> bool:
@@ -41,10 +28,10 @@ def _under_way(log: Path) -> bool:
 def test_the_clients_fail_over_to_a_second_router_when_the_first_dies(fleet: Fleet, tmp_path: Path) -> None:
     first, second = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     router = fleet.cli("router", "--profile", "hosts", "--listen", first, "--fleet", fleet.name)
-    _wait_for_router(first)
+    wait_for_router(ZenohOptions("client", (first,)))
     fleet.cli("router", "--profile", "hosts", "--listen", second, "--connect", first, "--fleet", fleet.name,
               "--name", "router2")  # fmt: skip
-    _wait_for_router(second)
+    wait_for_router(ZenohOptions("client", (second,)))
     log = tmp_path / "run.mcap"
     run = fleet.cli(
         "run", COLUMN, "--profile", "hosts", "--connect", first, "--connect", second, "--fleet", fleet.name,

@@ -20,9 +20,8 @@ from formation.analysis.log import NotALogError, read_run
 from formation.analysis.report import motion_fields
 from formation.deploy.launch import WORLD_LOSS_GRACE
 from formation.deploy.scenario import bundled
-from formation.protocol.errors import TransportError
 from formation.protocol.transport import ZenohOptions, free_port, open_session
-from tests.conftest import Cli, Fleet
+from tests.conftest import Cli, Fleet, wait_for_router
 
 pytestmark = pytest.mark.process
 COLUMN = str(bundled("column"))
@@ -131,7 +130,8 @@ def test_a_signal_while_the_launcher_waits_for_a_hung_recorder_exits_130_and_the
         ended.set()
 
     options = ZenohOptions(mode="client", connect=(endpoint,), fleet=fleet.name)
-    with connected_session(options) as session:
+    wait_for_router(options)
+    with open_session(options.config()) as session:
         session.declare_subscriber(options.keys.event("end"), freeze)
         assert ended.wait(120), "the world never announced the end of the run"
     _wait_until(lambda: not role_pids(fleet, "world"))
@@ -142,21 +142,6 @@ def test_a_signal_while_the_launcher_waits_for_a_hung_recorder_exits_130_and_the
     assert "Traceback" not in err and "interrupted by SIGINT" in err
     assert fleet.pids() == []
     assert read_run(log_path).complete  # continued and asked to finish, the recorder finished its file
-
-
-@contextlib.contextmanager
-def connected_session(options: ZenohOptions):  # type: ignore[no-untyped-def]
-    """A client session of the launcher's router, retried until the router listens."""
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            with open_session(options.config()) as session:
-                yield session
-                return
-        except TransportError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
 
 
 def _wait_for(found, timeout: float = 60.0):  # type: ignore[no-untyped-def]

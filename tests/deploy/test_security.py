@@ -22,7 +22,7 @@ from formation.deploy.certs import write_certs
 from formation.deploy.scenario import bundled
 from formation.protocol.errors import TransportError
 from formation.protocol.transport import ZenohOptions, free_port, open_session
-from tests.conftest import CLI, Cli, Fleet
+from tests.conftest import CLI, Cli, Fleet, wait_for_router
 
 pytestmark = pytest.mark.process
 
@@ -69,16 +69,9 @@ def start_router(fleet: Fleet, certs: Path, log: Path | None = None) -> tuple[st
 
 
 def _wait_for_router(endpoint: str, certs: Path, fleet: str) -> None:
-    options = ZenohOptions("client", (endpoint,), fleet=fleet, profile="secure", certs=str(certs), identity="launcher")
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            with open_session(options.config()):
-                return
-        except TransportError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
+    wait_for_router(
+        ZenohOptions("client", (endpoint,), fleet=fleet, profile="secure", certs=str(certs), identity="launcher")
+    )
 
 
 def truth_payloads(path: Path) -> list[bytes]:

@@ -77,7 +77,8 @@ class Limits:
 
     @property
     def bounded(self) -> bool:
-        return not all(math.isinf(x) for x in (self.v_max, self.omega_max, self.a_max, self.alpha_max))
+        isinf = math.isinf
+        return not (isinf(self.v_max) and isinf(self.omega_max) and isinf(self.a_max) and isinf(self.alpha_max))
 
     def scale(self, v: float, omega: float) -> tuple[float, float]:
         """(v, omega) shrunk by one factor until both fit their bounds: the path's curvature is kept."""

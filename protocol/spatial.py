@@ -6,6 +6,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+BRUTE_FORCE_MAX = 16
+"""Up to this many points a look at every pair is cheaper than building the grid (same answer either way)."""
+
 
 def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]]:
     """For each point, the indices of the other points at most `radius` away (ascending).
@@ -15,6 +18,17 @@ def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]
     n = len(points)
     if not math.isfinite(radius):
         return [[j for j in range(n) if j != i] for i in range(n)]
+    if n <= BRUTE_FORCE_MAX:
+        found: list[list[int]] = [[] for _ in range(n)]
+        for i in range(n):
+            xi, yi = points[i][0], points[i][1]
+            for j in range(i + 1, n):
+                if math.hypot(points[j][0] - xi, points[j][1] - yi) <= radius:
+                    found[i].append(j)
+                    found[j].append(i)
+        for near in found:
+            near.sort()
+        return found
     # Any cell at least the radius wide finds every pair in adjacent cells; a hair wider (relative, and a few
     # ulps of the coordinates), because a rounded distance can be `radius` while the exact gap is wider.
     scale = max((abs(c) for p in points for c in p[:2]), default=0.0)
@@ -25,7 +39,7 @@ def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]
         key = (math.floor(p[0] / cell), math.floor(p[1] / cell))
         keys.append(key)
         grid.setdefault(key, []).append(i)
-    found: list[list[int]] = [[] for _ in range(n)]
+    found = [[] for _ in range(n)]
     for i, (cx, cy) in enumerate(keys):
         xi, yi = points[i][0], points[i][1]
         near = found[i]

@@ -200,12 +200,16 @@ def apply_limits(
 
 def integrate(params: WorldParams, state: WorldState, applied: Sequence[tuple[float, float]]) -> WorldState:
     """Advance every robot by one tick under its applied command (in ids order), held over the tick."""
-    dt = params.dt
-    poses = []
-    for (x, y, th), (v, omega) in zip(state.poses, applied, strict=True):
+    poses = _advance(params.dt, state.poses, applied)
+    return replace(state, tick=state.tick + 1, poses=poses, velocities=tuple(applied))
+
+
+def _advance(dt: float, poses: Sequence[Pose], applied: Sequence[tuple[float, float]]) -> tuple[Pose, ...]:
+    moved = []
+    for (x, y, th), (v, omega) in zip(poses, applied, strict=True):
         nx, ny, nth = arc_step(x, y, th, v, omega, dt)
-        poses.append((nx, ny, wrap_angle(nth)))
-    return replace(state, tick=state.tick + 1, poses=tuple(poses), velocities=tuple(applied))
+        moved.append((nx, ny, wrap_angle(nth)))
+    return tuple(moved)
 
 
 def transmit(
@@ -372,7 +376,8 @@ def begin_tick(
 ) -> tuple[dict[str, Observation], WorldState]:
     """Every robot's observation for this tick; what arrived leaves the pipe."""
     observations, pending = observe(params, state, state.pending, rng)
-    return observations, replace(state, pending=pending)
+    # Built directly rather than with dataclasses.replace: this runs every tick and replace costs as much again.
+    return observations, WorldState(state.tick, state.poses, pending, state.close, state.velocities, state.saturated)
 
 
 @dataclass(frozen=True, slots=True)
@@ -407,5 +412,6 @@ def finish_tick(
             detail = f"commanded ({v:.3f}, {omega:.3f}), applied ({av:.3f}, {aomega:.3f})"
             events.append(Event("saturation", t, rid, detail))
     pending = transmit(params, state.pending, state.tick, broadcasts, rng, state.poses)
-    moved = integrate(params, state, applied)
-    return TickResult(replace(moved, pending=pending, close=close, saturated=now_saturated), truth, tuple(events))
+    poses = _advance(params.dt, state.poses, applied)
+    moved = WorldState(state.tick + 1, poses, pending, close, tuple(applied), now_saturated)
+    return TickResult(moved, truth, tuple(events))

@@ -453,10 +453,18 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compile(args: argparse.Namespace) -> int:
+    from formation.deploy.compiled import build
+
+    print(build(quiet=False))
+    return 0
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
+    from formation.deploy.compiled import build
     from formation.deploy.scenario import load_scenario
     from formation.deploy.sweep import dask_executor, heatmap, local_executor, parse_axis, sweep
     from formation.world.faults import refuse_process_faults
@@ -470,9 +478,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise ScenarioError("--workers", "N", f"must be at least 1, got {args.workers}")
     path = _scenario_path(args)
     refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
-    executor = dask_executor(args.scheduler) if args.scheduler else local_executor(args.workers)
+    if args.scheduler and args.engine == "compiled":
+        raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")
     started = time.perf_counter()
-    doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor)
+    if args.scheduler:
+        executor = dask_executor(args.scheduler)
+    else:
+        executor = local_executor(args.workers, build(quiet=False) if args.engine == "compiled" else None)
+    doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, args.engine)
     doc["wall_time"] = time.perf_counter() - started
     png = heatmap(doc, axes, Path(args.out)) if axes else None
     if args.json:
@@ -541,6 +554,7 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from formation.deploy.compiled import ENGINES
     from formation.protocol.messages import CLOCKS
     from formation.protocol.transport import add_fleet_flag, add_profile_flags
 
@@ -614,6 +628,14 @@ def build_parser() -> argparse.ArgumentParser:
     crt.add_argument("--days", type=float, default=365.0, help="validity (365 days)")
     crt.set_defaults(handler=_cmd_certs)
 
+    cmp = sub.add_parser(
+        "compile",
+        help="build the compiled engine (mypyc) once and print its directory, for PYTHONPATH",
+        description="Builds the per-tick core (deploy/compiled.py: CORE) from this installation's own sources and "
+        "prints the directory; `PYTHONPATH=$(formation compile) formation simulate` then runs it compiled.",
+    )
+    cmp.set_defaults(handler=_cmd_compile)
+
     swp = command(
         "sweep", "contact-free and converged rates from random starts, over a grid of faults", "scenario", "edits"
     )
@@ -622,6 +644,10 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--seed", type=int, default=0, help="seed of the starts and of the runs (0)")
     swp.add_argument("--workers", type=int, default=2, help="local worker processes (2)")
     swp.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:8786)")
+    swp.add_argument(
+        "--engine", choices=ENGINES, default="python",
+        help="compiled: the same core compiled by mypyc, built once into the cache (python)",
+    )  # fmt: skip
     swp.add_argument("--out", default="sweep.png", metavar="PNG", help="heatmap file, with --vary (sweep.png)")
     swp.add_argument("--json", action="store_true", help="print one JSON document")
     swp.set_defaults(handler=_cmd_sweep)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import itertools
 import math
 import multiprocessing
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,11 +82,18 @@ class Job:
     faults: tuple[str, ...]
     seed: int
     trial: int
+    engine: str = "python"
+    """The engine the worker must be running (deploy/compiled.py); a mismatch is an error, never a silent fallback."""
 
 
 def trial(job: Job) -> tuple[bool, bool, float]:
     """Run one trial: (contact-free, converged, minimum separation)."""
+    from formation.deploy.compiled import CompileError, engine
     from formation.deploy.generate import random_starts
+
+    running = engine()
+    if running != job.engine:
+        raise CompileError(f"a sweep worker runs the {running} engine, not the {job.engine} one it was given")
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
 
@@ -122,11 +130,23 @@ def _worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def local_executor(workers: int = 2) -> Executor:
-    """Trials in this machine's processes (spawned: zenoh-free, fork-free), results in job order."""
+def local_executor(workers: int = 2, build: Path | None = None) -> Executor:
+    """Trials in this machine's processes (spawned: zenoh-free, fork-free), results in job order.
+
+    With `build` (a compiled build, deploy/compiled.py) the workers start with it first on their import path."""
 
     def run(fn: Callable[[Job], tuple[bool, bool, float]], jobs: list[Job]) -> Iterable[tuple[bool, bool, float]]:
-        with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker) as pool:
+        context = multiprocessing.get_context("spawn")
+        # A spawned worker takes its import path from this process's sys.path when it starts, and a spawn
+        # pool starts all its workers at construction: the build is on the path for exactly that moment.
+        if build is not None:
+            sys.path.insert(0, str(build))
+        try:
+            pool = context.Pool(workers, initializer=_worker)
+        finally:
+            if build is not None:
+                sys.path.remove(str(build))
+        with pool:
             yield from pool.imap(fn, jobs, chunksize=max(1, len(jobs) // (workers * 16)))
 
     return run
@@ -157,11 +177,16 @@ def sweep(
     overrides: Sequence[str] = (),
     seed: int = 0,
     executor: Executor | None = None,
+    engine: str = "python",
 ) -> dict[str, Any]:
     """Rates per grid point (one point, the scenario itself, without axes)."""
     text = Path(path).read_text(encoding="utf-8")
     points = list(itertools.product(*(a.values for a in axes)))
-    jobs = [Job(text, path, tuple(overrides), tuple(_faults(axes, p)), seed, k) for p in points for k in range(trials)]
+    jobs = [
+        Job(text, path, tuple(overrides), tuple(_faults(axes, p)), seed, k, engine)
+        for p in points
+        for k in range(trials)
+    ]
     progress = Progress("sweep", len(jobs))
     results: list[tuple[bool, bool, float]] = []
     for result in (executor or local_executor())(trial, jobs):

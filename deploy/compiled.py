@@ -1,0 +1,147 @@
+"""The compiled engine: the same source of the pure core, compiled to C extensions by mypyc.
+
+Nothing here is a second copy of a law. `build` copies this installation's `formation` sources into a
+cache directory, compiles the per-tick modules (CORE) with mypyc from exactly those files, and returns a
+directory to put first on PYTHONPATH: every `formation.*` import then resolves there, compiled where CORE
+says and interpreted elsewhere. The directory's name is a hash of the sources, the Python and the mypy
+version, so an edit to any source builds a new one and a stale build is never used.
+
+Floating point: the C compiler is told not to contract a * b + c into a fused multiply-add (it would on
+CPUs that have one), so the compiled modules compute the same doubles as CPython. tests/deploy/test_compiled.py
+checks that a sweep gives the same document both ways.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from formation.protocol.errors import FormationError
+
+SUBPACKAGES = ("protocol", "agents", "world", "analysis", "deploy")
+CORE = (
+    "protocol/unicycle.py",
+    "protocol/body.py",
+    "protocol/messages.py",
+    "protocol/spatial.py",
+    "agents/geometry.py",
+    "agents/laws.py",
+    "agents/progress.py",
+    "agents/supervisor.py",
+    "agents/safety.py",
+    "agents/agent.py",
+    "world/faults.py",
+    "world/model.py",
+    "deploy/simulate.py",
+)
+"""What one tick runs (the world's tick and every robot's step), compiled; the rest stays interpreted."""
+DONE = "complete"
+"""Written last into a finished build: a directory without it is an interrupted build, never used."""
+ENGINES = ("python", "compiled")
+
+
+class CompileError(FormationError, RuntimeError):
+    """The compiled engine cannot be built here (mypyc missing, or the C build failed)."""
+
+
+def cache_root() -> Path:
+    """$FORMATION_CACHE, else $XDG_CACHE_HOME/formation, else ~/.cache/formation; builds go under compiled/."""
+    base = os.environ.get("FORMATION_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "formation"
+    )
+    return Path(base) / "compiled"
+
+
+def _sources() -> dict[str, bytes]:
+    """Every file of this installation's formation package that a build needs, by path under formation/."""
+    files: dict[str, bytes] = {}
+    for sub in SUBPACKAGES:
+        package = importlib.import_module(f"formation.{sub}")
+        for folder in package.__path__:
+            base = Path(folder)
+            for path in sorted(base.rglob("*")):
+                if "__pycache__" in path.parts or not path.is_file():
+                    continue
+                if path.suffix in (".py", ".toml") or path.name == "py.typed":
+                    files[f"{sub}/{path.relative_to(base).as_posix()}"] = path.read_bytes()
+    return files
+
+
+def _mypy_version() -> str:
+    try:
+        from mypy.version import __version__
+    except ImportError:
+        raise CompileError(
+            "the compiled engine needs mypyc, which comes with mypy: pip install 'formation[compiled]'"
+        ) from None
+    return __version__
+
+
+def build_key(files: dict[str, bytes]) -> str:
+    digest = hashlib.sha256()
+    digest.update(f"{sys.version}|{sys.platform}|{_mypy_version()}|{'|'.join(CORE)}".encode())
+    for name in sorted(files):
+        digest.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
+    return digest.hexdigest()[:20]
+
+
+def build(root: Path | None = None, quiet: bool = True) -> Path:
+    """The directory of a compiled build of this installation's sources, built now if the cache lacks it."""
+    files = _sources()
+    target = (root or cache_root()) / build_key(files)
+    if (target / DONE).exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if not quiet:
+        print(f"building the compiled engine into {target} (once per source version)", file=sys.stderr)
+    work = Path(tempfile.mkdtemp(prefix=".build-", dir=target.parent))
+    keep = False
+    try:
+        for name, data in files.items():
+            path = work / "formation" / name
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+        # mypyc names modules by their paths: formation/ must be a regular package in the build.
+        (work / "formation" / "__init__.py").write_text('"""formation, compiled by mypyc (deploy/compiled.py)."""\n')
+        env = {**os.environ, "CFLAGS": f"{os.environ.get('CFLAGS', '')} -ffp-contract=off".strip()}
+        env.pop("MYPYPATH", None)
+        log = work / "mypyc.log"
+        with log.open("wb") as out:
+            done = subprocess.run(
+                [sys.executable, "-m", "mypyc", *(f"formation/{m}" for m in CORE)],
+                cwd=work, env=env, stdout=out, stderr=subprocess.STDOUT, check=False,
+            )  # fmt: skip
+        if done.returncode != 0:
+            keep = True
+            tail = log.read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
+            raise CompileError(f"mypyc could not build the compiled engine ({tail[0]}); full log in {log}")
+        shutil.rmtree(work / "build", ignore_errors=True)
+        (work / DONE).write_text(" ".join(CORE) + "\n")
+        try:
+            os.replace(work, target)
+        except OSError:
+            # Another process finished the same build first: its copy is identical.
+            if not (target / DONE).exists():
+                raise
+    finally:
+        if not keep:
+            shutil.rmtree(work, ignore_errors=True)
+    return target
+
+
+def engine() -> str:
+    """Which engine this process is running: "compiled" when the agent step was imported from a mypyc build."""
+    module = importlib.import_module("formation.agents.agent")
+    return "python" if str(module.__file__).endswith(".py") else "compiled"
+
+
+def pythonpath(build_dir: Path) -> str:
+    """PYTHONPATH that puts the build ahead of the installation (and keeps what was there)."""
+    previous = os.environ.get("PYTHONPATH")
+    return str(build_dir) if not previous else f"{build_dir}{os.pathsep}{previous}"

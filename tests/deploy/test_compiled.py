@@ -1,0 +1,77 @@
+"""The compiled engine is the same source compiled: it must give the interpreted engine's numbers exactly."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from formation.deploy.compiled import CORE, CompileError, build_key, engine
+from formation.deploy.scenario import bundled
+from formation.deploy.sweep import Job, trial
+from tests.conftest import Cli
+
+
+def _without_wall_time(text: str) -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads(text)
+    doc.pop("wall_time")
+    return doc
+
+
+def test_a_worker_on_the_wrong_engine_refuses_the_job() -> None:
+    path = bundled("column")
+    job = Job(path.read_text(), str(path), ("run.duration=1",), (), 0, 0, engine="compiled")
+    assert engine() == "python"
+    with pytest.raises(CompileError, match="runs the python engine, not the compiled one"):
+        trial(job)
+
+
+def test_the_build_key_follows_every_source_byte() -> None:
+    files = {"agents/laws.py": b"x = 1\n", "deploy/scenarios/column.toml": b"[run]\n"}
+    key = build_key(files)
+    assert key == build_key(dict(reversed(files.items())))
+    assert key != build_key({**files, "agents/laws.py": b"x = 2\n"})
+    assert key != build_key({**files, "agents/extra.py": b""})
+
+
+@pytest.mark.process
+def test_compiled_simulate_and_sweep_give_the_interpreted_numbers(cli: Cli, tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["FORMATION_CACHE"] = str(tmp_path / "cache")
+    built = cli("compile", env=env, timeout=900)
+    assert built.returncode == 0, built.stderr
+    build = Path(built.stdout.strip())
+    assert (build / "complete").exists()
+    for module in CORE:
+        assert list(build.glob(f"formation/{module[:-3]}.*.so")), module
+    compiled_env = {**env, "PYTHONPATH": str(build)}
+    which = subprocess.run(
+        [sys.executable, "-c", "from formation.deploy.compiled import engine; print(engine())"],
+        env=compiled_env, capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    assert which.stdout.strip() == "compiled"
+
+    args = ("simulate", "column", "--set", "run.duration=60", "--json")
+    interpreted = cli(*args, env=env)
+    compiled = cli(*args, env=compiled_env)
+    assert interpreted.returncode == 0 and compiled.returncode == 0, interpreted.stderr + compiled.stderr
+    assert _without_wall_time(compiled.stdout) == _without_wall_time(interpreted.stdout)
+
+    sweep = ("sweep", "column", "--trials", "4", "--seed", "3", "--set", "run.duration=40", "--json")
+    python_doc = cli(*sweep, env=env)
+    compiled_doc = cli(*sweep, "--engine", "compiled", env=env)  # builds nothing: the cache has it
+    assert python_doc.returncode == 0 and compiled_doc.returncode == 0, python_doc.stderr + compiled_doc.stderr
+    assert "building" not in compiled_doc.stderr
+    assert _without_wall_time(compiled_doc.stdout) == _without_wall_time(python_doc.stdout)
+
+
+@pytest.mark.process
+def test_the_compiled_engine_is_refused_on_a_cluster(cli: Cli) -> None:
+    done = cli("sweep", "column", "--trials", "1", "--engine", "compiled", "--scheduler", "tcp://127.0.0.1:1")
+    assert done.returncode == 2
+    assert "compiled" in done.stderr and "Traceback" not in done.stderr

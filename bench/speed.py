@@ -5,6 +5,7 @@
 Reports the best of N end-to-end runs of the real command (process start, imports, simulation,
 metrics, printing), the in-process simulation rate, and in the same run the rate of a bare loop that
 only integrates the same robots with the world's integrator and no control (the physics ceiling).
+Also `formation --help`, against the interpreter's own start (`python -c pass`), its floor.
 """
 
 from __future__ import annotations
@@ -31,6 +32,17 @@ def main() -> int:
             [sys.executable, "-m", "formation.deploy.cli", "simulate", str(path)], check=True, capture_output=True
         )
         walls.append(time.perf_counter() - started)
+
+    def best(argv: list[str]) -> float:
+        times = []
+        for _ in range(args.repeat):
+            started = time.perf_counter()
+            subprocess.run(argv, check=True, capture_output=True)
+            times.append(time.perf_counter() - started)
+        return min(times)
+
+    helps = best([sys.executable, "-m", "formation.deploy.cli", "--help"])
+    floor = best([sys.executable, "-c", "pass"])
     sc = load_scenario(path)
     sim = min(simulate(sc).wall_time for _ in range(args.repeat))
     config = sc.world_config()
@@ -52,6 +64,7 @@ def main() -> int:
     print(f"  in-process simulation: {sim:.2f} s = {ticks / sim:,.0f} ticks/s")
     print(f"  ceiling, integration only: {min(bare):.3f} s = {ticks / min(bare):,.0f} ticks/s")
     print(f"  ratio simulation / ceiling: {min(bare) / sim:.2f}")
+    print(f"formation --help (best of {args.repeat}): {helps:.3f} s; python -c pass: {floor:.3f} s")
     return 0
 
 

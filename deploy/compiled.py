@@ -109,6 +109,8 @@ def build(root: Path | None = None, quiet: bool = True) -> Path:
             path.write_bytes(data)
         # mypyc names modules by their paths: formation/ must be a regular package in the build.
         (work / "formation" / "__init__.py").write_text('"""formation, compiled by mypyc (deploy/compiled.py)."""\n')
+        # Third-party modules without type information (msgpack, zenoh, mcap) are Any to mypyc.
+        (work / "mypy.ini").write_text("[mypy]\nignore_missing_imports = True\n")
         env = {**os.environ, "CFLAGS": f"{os.environ.get('CFLAGS', '')} -ffp-contract=off".strip()}
         env.pop("MYPYPATH", None)
         log = work / "mypyc.log"
@@ -119,8 +121,9 @@ def build(root: Path | None = None, quiet: bool = True) -> Path:
             )  # fmt: skip
         if done.returncode != 0:
             keep = True
-            tail = log.read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
-            raise CompileError(f"mypyc could not build the compiled engine ({tail[0]}); full log in {log}")
+            lines = log.read_text(errors="replace").strip().splitlines()
+            first = next((line for line in lines if "error" in line), lines[-1] if lines else "no output")
+            raise CompileError(f"mypyc could not build the compiled engine ({first}); full log in {log}")
         shutil.rmtree(work / "build", ignore_errors=True)
         (work / DONE).write_text(" ".join(CORE) + "\n")
         try:

@@ -32,6 +32,8 @@ from formation.protocol.transport import (
 from formation.protocol.wire import decode_stamp
 
 IDLE_SLEEP = 0.001
+BURST = 256
+"""Samples written between two looks at the clock, the flush timer and the stop flag."""
 FIFO = 1 << 14
 """Samples the recorder's subscriber holds before the transport waits for it."""
 END_GRACE = 1.0
@@ -72,21 +74,27 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
             info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
             token = session.liveliness().declare_token(keys.service("recorder"))
             ending_at = last_heard = None
+            roster_key = keys.roster
             while not STOP:
-                sample = sub.try_recv()
-                if sample is None:
+                # Drain a burst with no per-sample bookkeeping beyond the write; flush, clock and stop checks
+                # once per burst (a burst is bounded, so a stop request waits for at most BURST writes).
+                wrote = 0
+                while wrote < BURST and (sample := sub.try_recv()) is not None:
+                    key = _write(writer, sample, tap)
+                    wrote += 1
+                    if key == roster_key:
+                        roster = _roster(sample.payload.to_bytes()) or roster
+                    elif key == end_key and ending_at is None:
+                        ending_at = time.monotonic() + END_LIMIT
+                if wrote:
+                    last_heard = time.monotonic()
                     writer.maybe_flush()
-                    now = time.monotonic()
-                    if ending_at is not None and (now > ending_at or now - (last_heard or now) > END_GRACE):
-                        break
-                    time.sleep(IDLE_SLEEP)
                     continue
-                key = _write(writer, sample, tap)
-                last_heard = time.monotonic()
-                if key == keys.roster:
-                    roster = _roster(sample.payload.to_bytes()) or roster
-                elif key == end_key and ending_at is None:
-                    ending_at = last_heard + END_LIMIT
+                writer.maybe_flush()
+                now = time.monotonic()
+                if ending_at is not None and (now > ending_at or now - (last_heard or now) > END_GRACE):
+                    break
+                time.sleep(IDLE_SLEEP)
             token.undeclare()
             info.undeclare()
             while (sample := sub.try_recv()) is not None:  # what arrived before we stopped listening
@@ -106,7 +114,6 @@ def _write(writer: LogWriter, sample: Any, tap: ViewerTap | None) -> str:
     writer.write(key, payload, log_time, sim if sim is not None else log_time)
     if tap is not None:
         tap.feed(key, payload, log_time)
-    writer.maybe_flush()
     return key
 
 

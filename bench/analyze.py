@@ -1,6 +1,6 @@
 """`formation analyze` on a log of over a million messages, against the rate at which mcap alone reads it.
 
-    python bench/analyze.py [--duration 120] [--repeat 3] [--log FILE.mcap]
+    python bench/analyze.py [--duration 600] [--repeat 3] [--log FILE.mcap]
 
 Writes (once) the wedge30 scenario's log with `formation simulate --out` (30 robots, 91 samples a tick),
 then times in the same run: the mcap library iterating every message of the file (the ceiling: no
@@ -37,7 +37,9 @@ def mcap_alone(path: Path) -> int:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--duration", type=float, default=120.0, help="simulated seconds of wedge30 to log")
+    parser.add_argument(
+        "--duration", type=float, default=600.0, help="simulated seconds of wedge30 (600: 1.1 M messages)"
+    )
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--log", help="use this log instead of writing one")
     args = parser.parse_args()

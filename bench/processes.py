@@ -4,7 +4,8 @@
 
 Runs `formation run` (one process per robot, a world, a recorder and a router) and, while it runs, reads every one
 of its processes' peak resident set size (VmHWM in /proc/<pid>/status, the kernel's own high-water mark).
-Prints the run's summary figures, the end-to-end and world-loop wall times, and the peak RSS of the robot
+Prints the run's summary figures, the end-to-end and world-loop wall times, the CPU each kind of process
+used over the run (from /proc/<pid>/stat: all threads, start-up included), and the peak RSS of the robot
 processes (median and worst), of the world and of the recorder.
 """
 
@@ -53,11 +54,22 @@ def fleet_processes(fleet: str) -> dict[int, str]:
     return found
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time the process has used so far (all its threads), from /proc/<pid>/stat."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 class Sampler(threading.Thread):
     def __init__(self, fleet: str) -> None:
         super().__init__(daemon=True)
         self.fleet = fleet
         self.peaks: dict[str, int] = {}
+        self.cpu: dict[int, tuple[str, float]] = {}
+        """pid -> (role, CPU seconds at the last look): a process's last look is within 0.5 s of its exit."""
         self.stopping = threading.Event()
 
     def run(self) -> None:
@@ -66,6 +78,18 @@ class Sampler(threading.Thread):
                 kb = peak_rss(pid)
                 if kb is not None:
                     self.peaks[role] = max(self.peaks.get(role, 0), kb)
+                used = cpu_seconds(pid)
+                if used is not None:
+                    self.cpu[pid] = (role, used)
+
+    def cpu_by_kind(self) -> dict[str, tuple[int, float]]:
+        """kind (agent, world, record, router, run) -> (processes, CPU seconds in all)."""
+        kinds: dict[str, tuple[int, float]] = {}
+        for role, used in self.cpu.values():
+            kind = role.split()[0]
+            n, total = kinds.get(kind, (0, 0.0))
+            kinds[kind] = (n + 1, total + used)
+        return kinds
 
 
 def main() -> int:
@@ -100,9 +124,23 @@ def main() -> int:
     rate = doc["ticks"] / doc["wall_time"]
     print(f"  end to end {total:.1f} s; world loop {doc['wall_time']:.1f} s = {rate:.1f} ticks/s")
     print(f"  contacts {doc['contacts']}, converged {doc['converged']}, min separation {doc['min_separation']:.2f} m")
-    if "missed_ticks" in doc:
+    if doc.get("latency"):
         latency = doc["latency"]
-        print(f"  missed ticks {doc['missed_ticks']}, latency p50 {latency['p50']:.4f} s, p99 {latency['p99']:.4f} s")
+        robot_ticks = doc["ticks"] * len(doc["robots"])
+        print(
+            f"  missed robot-ticks {doc['missed_ticks']} of {robot_ticks} "
+            f"({100 * doc['missed_ticks'] / robot_ticks:.1f} %), "
+            f"{doc.get('missed_on_time', 0)} in on-time ticks; world overruns {doc.get('overruns', 0)}; "
+            f"latency p50 {latency['p50']:.4f} s, p99 {latency['p99']:.4f} s"
+        )
+    kinds = sampler.cpu_by_kind()
+    if kinds:
+        cells = [
+            f"{kind} {100 * used / total:.0f} %" + (f" ({100 * used / total / n:.1f} % each of {n})" if n > 1 else "")
+            for kind, (n, used) in sorted(kinds.items())
+        ]
+        machine = 100 * sum(used for _, used in kinds.values()) / total
+        print(f"  CPU over the run, % of one core: {', '.join(cells)}; all {machine:.0f} % of {100 * os.cpu_count()} %")
     if robots:
         print(
             f"  peak RSS of the {len(robots)} robot processes: median {statistics.median(robots) / 1024:.1f} MB, "

@@ -377,7 +377,10 @@ def begin_tick(
     """Every robot's observation for this tick; what arrived leaves the pipe."""
     observations, pending = observe(params, state, state.pending, rng)
     # Built directly rather than with dataclasses.replace: this runs every tick and replace costs as much again.
-    return observations, WorldState(state.tick, state.poses, pending, state.close, state.velocities, state.saturated)
+    return observations, WorldState(
+        tick=state.tick, poses=state.poses, pending=pending, close=state.close, velocities=state.velocities,
+        saturated=state.saturated,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -413,5 +416,12 @@ def finish_tick(
             events.append(Event("saturation", t, rid, detail))
     pending = transmit(params, state.pending, state.tick, broadcasts, rng, state.poses)
     poses = _advance(params.dt, state.poses, applied)
-    moved = WorldState(state.tick + 1, poses, pending, close, tuple(applied), now_saturated)
+    moved = WorldState(
+        tick=state.tick + 1,
+        poses=poses,
+        pending=pending,
+        close=close,
+        velocities=tuple(applied),
+        saturated=now_saturated,
+    )
     return TickResult(moved, truth, tuple(events))

@@ -131,7 +131,10 @@ class ZenohOptions:
     def config(self, *, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> Any:
         """A zenoh.Config; `listen`/`connect` are the defaults used when the options give none.
 
-        The one place a session config is built: multicast scouting is always off (it fails silently here).
+        The one place a session config is built: multicast scouting is always off (it fails silently here), and
+        so is shared memory (`--cfg transport/shared_memory/enabled:true` turns it on): zenoh sends a payload
+        above its size threshold through a /dev/shm segment that every receiver maps, which took a robot of
+        grid100 from 37 to 57 MB resident, for no measured gain in rate (docs/runtime.md).
         """
         try:
             cfg = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
@@ -140,6 +143,7 @@ class ZenohOptions:
         entries: list[tuple[str, str]] = [
             ("mode", json.dumps(self.mode)),
             ("scouting/multicast/enabled", "false"),
+            ("transport/shared_memory/enabled", "false"),
             ("connect/endpoints", json.dumps(self.endpoints(self.connect, connect))),
             ("listen/endpoints", json.dumps(self.endpoints(self.listen, listen) if self.mode != "client" else [])),
             *self.security_entries(),

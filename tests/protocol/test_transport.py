@@ -43,6 +43,12 @@ def test_defaults_are_peer_mode_without_multicast_on_the_given_endpoints() -> No
     assert setting(cfg, "listen/endpoints") == ["tcp/127.0.0.1:0"]
 
 
+def test_shared_memory_is_off_unless_asked_for() -> None:
+    assert setting(zenoh_config(flags()), "transport/shared_memory/enabled") is False
+    again = zenoh_config(flags("--cfg", "transport/shared_memory/enabled:true"))
+    assert setting(again, "transport/shared_memory/enabled") is True
+
+
 def test_flags_override_defaults_and_cfg_sets_any_key(tmp_path) -> None:  # type: ignore[no-untyped-def]
     config = tmp_path / "z.json5"
     config.write_text("{ transport: { link: { tx: { lease: 3000 } } } }")

@@ -98,6 +98,11 @@ def main() -> int:
     parser.add_argument("--clock", default="lockstep", choices=("lockstep", "realtime"))
     parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     parser.add_argument("--set", action="append", default=[], help="scenario override")
+    parser.add_argument(
+        "--bare", action="store_true",
+        help="realtime: also run the bare paced Zenoh loop (bench/runtime.py) with the same processes, dt, ticks "
+        "and message sizes, in the same run, and compare latencies",
+    )  # fmt: skip
     args = parser.parse_args()
     fleet = f"bench{os.getpid()}"
     sets = [a for item in args.set for a in ("--set", item)]
@@ -113,12 +118,22 @@ def main() -> int:
             capture_output=True, text=True,
         )  # fmt: skip
         total = time.perf_counter() - started
-    sampler.stopping.set()
-    sampler.join()
-    if done.returncode != 0:
-        print(done.stderr, file=sys.stderr)
-        return done.returncode
-    doc = json.loads(done.stdout)
+        sampler.stopping.set()
+        sampler.join()
+        if done.returncode != 0:
+            print(done.stderr, file=sys.stderr)
+            return done.returncode
+        doc = json.loads(done.stdout)
+        bare = None
+        if args.bare and args.clock == "realtime":
+            sys.path.insert(0, str(Path(__file__).parent))
+            from runtime import hub, log_sizes
+
+            from formation.deploy.scenario import bundled, bundled_names, load_scenario
+
+            path = bundled(args.scenario) if args.scenario in bundled_names() else Path(args.scenario)
+            dt = load_scenario(path, [*args.set, *([f"run.duration={args.duration}"] if args.duration else [])]).run.dt
+            bare = hub(len(doc["robots"]), doc["ticks"], log_sizes(Path(f"{tmp}/run.mcap")), period=dt)
     robots = [kb for role, kb in sampler.peaks.items() if role.startswith("agent")]
     print(f"formation run {args.scenario} --clock {args.clock}: {len(doc['robots'])} robots, {doc['ticks']} ticks")
     rate = doc["ticks"] / doc["wall_time"]
@@ -149,6 +164,16 @@ def main() -> int:
     for role in ("world", "record", "router", "run"):
         if role in sampler.peaks:
             print(f"  peak RSS of {role}: {sampler.peaks[role] / 1024:.1f} MB")
+    if bare is not None and not isinstance(bare, float):
+        print(
+            f"bare paced Zenoh loop, same processes, dt, ticks and message sizes: {bare.rate:.1f} ticks/s, "
+            f"{bare.expected - bare.on_time} of {bare.expected} answers later than one tick or missing "
+            f"({100 * (bare.expected - bare.on_time) / bare.expected:.1f} %), {bare.overruns} overruns; "
+            f"latency p50 {bare.percentile(0.5):.4f} s, p99 {bare.percentile(0.99):.4f} s"
+        )
+        if doc.get("latency"):
+            ratio = doc["latency"]["p99"] / bare.percentile(0.99)
+            print(f"  p99 ratio formation run / bare: {ratio:.2f} (target <= 2)")
     return 0
 
 

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,7 +52,9 @@ def router(endpoint: str) -> None:
             time.sleep(1.0)
 
 
-def robot(endpoint: str, rid: str, pose_size: int, cmd_size: int) -> None:
+def robot(endpoint: str, rid: str, pose_size: int, cmd_size: int, echo: bool = False) -> None:
+    """A bare robot: two samples back for every observation (with `echo`, the command starts with the
+    observation's first 8 bytes, its tick, so that a paced hub can time each answer)."""
     import zenoh
 
     with zenoh.open(_cfg(connect=endpoint)) as s:
@@ -68,7 +72,7 @@ def robot(endpoint: str, rid: str, pose_size: int, cmd_size: int) -> None:
             if str(sample.key_expr).endswith("/end"):
                 break
             pose.put(pose_bytes)
-            cmd.put(cmd_bytes)
+            cmd.put(sample.payload.to_bytes()[:8] + cmd_bytes[8:] if echo else cmd_bytes)
         token.undeclare()
 
 
@@ -97,7 +101,25 @@ def recorder(endpoint: str, out: str) -> None:
     writer.finish()
 
 
-def hub(n: int, ticks: int, sizes: Sizes) -> float:
+@dataclass(frozen=True)
+class Paced:
+    """What a paced bare loop measured: observation-to-command latencies and how many answers came in time."""
+
+    latencies: list[float]
+    on_time: int
+    expected: int
+    overruns: int
+    rate: float
+
+    def percentile(self, q: float) -> float:
+        ordered = sorted(self.latencies)
+        return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))] if ordered else math.inf
+
+
+def hub(n: int, ticks: int, sizes: Sizes, period: float | None = None) -> float | Paced:
+    """The bare loop with n robots: lockstep (the next tick once every answer is in; returns ticks/s), or with
+    `period`, paced by the wall clock like the realtime world (a thread publishes each tick at its deadline,
+    skipping ahead after a late start instead of bursting; returns the latencies of the answers)."""
     import zenoh
 
     from formation.protocol.transport import await_tokens, free_port
@@ -105,6 +127,7 @@ def hub(n: int, ticks: int, sizes: Sizes) -> float:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ids = [f"r{i}" for i in range(n)]
     me = [sys.executable, __file__]
+    echo = ["echo"] if period is not None else []
     with tempfile.TemporaryDirectory() as tmp:
         procs = [subprocess.Popen([*me, "router", endpoint])]
         try:
@@ -120,32 +143,82 @@ def hub(n: int, ticks: int, sizes: Sizes) -> float:
                 inbox = s.declare_subscriber("bare/robot/**", zenoh.handlers.FifoChannel(1 << 16))
                 procs.append(subprocess.Popen([*me, "recorder", endpoint, f"{tmp}/bare.mcap"]))
                 procs += [
-                    subprocess.Popen([*me, "robot", endpoint, rid, str(sizes.pose), str(sizes.cmd)]) for rid in ids
+                    subprocess.Popen([*me, "robot", endpoint, rid, str(sizes.pose), str(sizes.cmd), *echo])
+                    for rid in ids
                 ]
-                await_tokens(s, {f"bare/alive/{rid}" for rid in ids} | {"bare/service/recorder"}, 60.0, "hub")
+                await_tokens(s, {f"bare/alive/{rid}" for rid in ids} | {"bare/service/recorder"}, 120.0, "hub")
                 block = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
                 obs = [s.declare_publisher(f"bare/world/{rid}/obs", **block) for rid in ids]
                 truth = s.declare_publisher("bare/world/truth", **block)
                 obs_bytes, truth_bytes = b"o" * sizes.obs, b"t" * sizes.truth
                 started = time.perf_counter()
-                for _ in range(ticks):
-                    for pub in obs:
-                        pub.put(obs_bytes)
-                    for _ in range(2 * n):
-                        inbox.recv()
-                    truth.put(truth_bytes)
-                elapsed = time.perf_counter() - started
+                result: float | Paced
+                if period is None:
+                    for _ in range(ticks):
+                        for pub in obs:
+                            pub.put(obs_bytes)
+                        for _ in range(2 * n):
+                            inbox.recv()
+                        truth.put(truth_bytes)
+                    result = ticks / (time.perf_counter() - started)
+                else:
+                    result = _paced(s, inbox, obs, truth, obs_bytes, truth_bytes, ticks, period, started)
                 s.put("bare/event/end", b"")
                 for rid in ids:
                     s.put(f"bare/world/{rid}/end", b"")
                 for p in procs[1:]:
-                    p.wait(60)
+                    p.wait(120)
         finally:
             for p in procs:
                 if p.poll() is None:
                     p.kill()
                     p.wait()
-    return ticks / elapsed
+    return result
+
+
+def _paced(
+    s: Any, inbox: Any, obs: list[Any], truth: Any, obs_bytes: bytes, truth_bytes: bytes, ticks: int, period: float,
+    started: float,
+) -> Paced:  # fmt: skip
+    sent: dict[int, float] = {}
+    overruns = 0
+
+    def pace() -> None:
+        nonlocal overruns
+        due = time.perf_counter()
+        for k in range(ticks):
+            now = time.perf_counter()
+            if now < due:
+                time.sleep(due - now)
+                now = time.perf_counter()
+            if now - due > 0.5 * period:  # the world's Pacer rule: a late start skips ahead, no burst
+                overruns += 1
+                due = now
+            due += period
+            sent[k] = time.perf_counter()
+            stamp = k.to_bytes(8, "little")
+            for pub in obs:
+                pub.put(stamp + obs_bytes[8:])
+            truth.put(truth_bytes)
+        time.sleep(2 * period)  # the last answers
+        s.put("bare/robot/hub/stop", b"")
+
+    pacer = threading.Thread(target=pace)
+    pacer.start()
+    latencies: list[float] = []
+    on_time = 0
+    while True:
+        sample = inbox.recv()
+        key = str(sample.key_expr)
+        if key.endswith("/stop"):
+            break
+        if key.endswith("/cmd"):
+            latency = time.perf_counter() - sent[int.from_bytes(sample.payload.to_bytes()[:8], "little")]
+            latencies.append(latency)
+            on_time += latency <= period
+    pacer.join()
+    rate = ticks / (time.perf_counter() - started - 2 * period)
+    return Paced(latencies, on_time, ticks * len(obs), overruns, rate)
 
 
 def scenario_file(n: int, tmp: str) -> Path:
@@ -206,7 +279,9 @@ def main() -> int:
             for _ in range(args.repeat):
                 rate, total, sizes = runtime(path, args.ticks)
                 rates.append(rate)
-                ceilings.append(hub(n, args.ticks, sizes))
+                ceiling = hub(n, args.ticks, sizes)
+                assert isinstance(ceiling, float)
+                ceilings.append(ceiling)
                 print(
                     f"n={n:3d}  run {rate:7.0f} ticks/s ({total:.1f} s end to end)   bare {ceilings[-1]:7.0f} ticks/s"
                     f"   (obs {sizes.obs} B, pose {sizes.pose} B, cmd {sizes.cmd} B, truth {sizes.truth} B)",
@@ -222,7 +297,7 @@ def main() -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "robot":
-        robot(sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]))
+        robot(sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), sys.argv[6:7] == ["echo"])
     elif len(sys.argv) > 1 and sys.argv[1] == "recorder":
         recorder(sys.argv[2], sys.argv[3])
     elif len(sys.argv) > 1 and sys.argv[1] == "router":

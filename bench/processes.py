@@ -22,6 +22,9 @@ import threading
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).parent))
+from runtime import cpu_seconds, hub, log_sizes
+
 
 def peak_rss(pid: int) -> int | None:
     """VmHWM of a process in kB (None once it has gone)."""
@@ -52,15 +55,6 @@ def fleet_processes(fleet: str) -> dict[int, str]:
             role = "agent " + words[words.index("--id") + 1]
         found[int(entry)] = role
     return found
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU time the process has used so far (all its threads), from /proc/<pid>/stat."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class Sampler(threading.Thread):
@@ -104,6 +98,8 @@ def main() -> int:
         "and message sizes, in the same run, and compare latencies",
     )  # fmt: skip
     args = parser.parse_args()
+    if args.bare and args.clock != "realtime":
+        parser.error("--bare is the paced ceiling of a realtime run: give --clock realtime")
     fleet = f"bench{os.getpid()}"
     sets = [a for item in args.set for a in ("--set", item)]
     if args.duration is not None:
@@ -125,14 +121,11 @@ def main() -> int:
             return done.returncode
         doc = json.loads(done.stdout)
         bare = None
-        if args.bare and args.clock == "realtime":
-            sys.path.insert(0, str(Path(__file__).parent))
-            from runtime import hub, log_sizes
-
+        if args.bare:
             from formation.deploy.scenario import bundled, bundled_names, load_scenario
 
             path = bundled(args.scenario) if args.scenario in bundled_names() else Path(args.scenario)
-            dt = load_scenario(path, [*args.set, *([f"run.duration={args.duration}"] if args.duration else [])]).run.dt
+            dt = load_scenario(path, sets[1::2]).run.dt
             bare = hub(len(doc["robots"]), doc["ticks"], log_sizes(Path(f"{tmp}/run.mcap")), period=dt)
     robots = [kb for role, kb in sampler.peaks.items() if role.startswith("agent")]
     print(f"formation run {args.scenario} --clock {args.clock}: {len(doc['robots'])} robots, {doc['ticks']} ticks")
@@ -149,6 +142,9 @@ def main() -> int:
             f"latency p50 {latency['p50']:.4f} s, p99 {latency['p99']:.4f} s"
         )
     kinds = sampler.cpu_by_kind()
+    if "agent" in kinds:
+        n, used = kinds["agent"]
+        print(f"  robots' CPU: {1e3 * used / (n * doc['ticks']):.2f} ms per robot-tick (start-up included)")
     if kinds:
         cells = [
             f"{kind} {100 * used / total:.0f} %" + (f" ({100 * used / total / n:.1f} % each of {n})" if n > 1 else "")
@@ -165,11 +161,14 @@ def main() -> int:
         if role in sampler.peaks:
             print(f"  peak RSS of {role}: {sampler.peaks[role] / 1024:.1f} MB")
     if bare is not None and not isinstance(bare, float):
+        missing = bare.expected - bare.on_time
         print(
             f"bare paced Zenoh loop, same processes, dt, ticks and message sizes: {bare.rate:.1f} ticks/s, "
-            f"{bare.expected - bare.on_time} of {bare.expected} answers later than one tick or missing "
-            f"({100 * (bare.expected - bare.on_time) / bare.expected:.1f} %), {bare.overruns} overruns; "
-            f"latency p50 {bare.percentile(0.5):.4f} s, p99 {bare.percentile(0.99):.4f} s"
+            f"{missing} of {bare.expected} answers not within their tick ({100 * missing / bare.expected:.1f} %; "
+            f"{bare.late} after the next tick went out), {bare.overruns} overruns; "
+            f"latency (answers within their tick, as the world counts) p50 {bare.percentile(0.5):.4f} s, "
+            f"p99 {bare.percentile(0.99):.4f} s; bare robots' CPU "
+            f"{1e3 * bare.robot_cpu / (bare.expected or 1):.2f} ms per robot-tick"
         )
         if doc.get("latency"):
             ratio = doc["latency"]["p99"] / bare.percentile(0.99)

@@ -15,8 +15,10 @@ hub and robots, a polled FIFO in the recorder).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -101,15 +103,28 @@ def recorder(endpoint: str, out: str) -> None:
     writer.finish()
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time the process has used so far (all its threads), from /proc/<pid>/stat."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 @dataclass(frozen=True)
 class Paced:
-    """What a paced bare loop measured: observation-to-command latencies and how many answers came in time."""
+    """What a paced bare loop measured, counted as the realtime world counts: the latency of an answer that
+    arrives while its tick is the current one; an answer after the next tick went out is late (not timed)."""
 
     latencies: list[float]
     on_time: int
+    late: int
     expected: int
     overruns: int
     rate: float
+    robot_cpu: float
+    """CPU seconds of all the bare robot processes over the paced ticks."""
 
     def percentile(self, q: float) -> float:
         ordered = sorted(self.latencies)
@@ -162,7 +177,11 @@ def hub(n: int, ticks: int, sizes: Sizes, period: float | None = None) -> float 
                         truth.put(truth_bytes)
                     result = ticks / (time.perf_counter() - started)
                 else:
-                    result = _paced(s, inbox, obs, truth, obs_bytes, truth_bytes, ticks, period, started)
+                    robots = procs[2:]
+                    before = sum(cpu_seconds(p.pid) or 0.0 for p in robots)
+                    paced = _paced(s, inbox, obs, truth, obs_bytes, truth_bytes, ticks, period, started)
+                    used = sum(cpu_seconds(p.pid) or 0.0 for p in robots) - before
+                    result = dataclasses.replace(paced, robot_cpu=used)
                 s.put("bare/event/end", b"")
                 for rid in ids:
                     s.put(f"bare/world/{rid}/end", b"")
@@ -182,43 +201,51 @@ def _paced(
 ) -> Paced:  # fmt: skip
     sent: dict[int, float] = {}
     overruns = 0
+    current = -1
 
     def pace() -> None:
-        nonlocal overruns
-        due = time.perf_counter()
-        for k in range(ticks):
-            now = time.perf_counter()
-            if now < due:
-                time.sleep(due - now)
+        nonlocal overruns, current
+        try:
+            due = time.perf_counter()
+            for k in range(ticks):
                 now = time.perf_counter()
-            if now - due > 0.5 * period:  # the world's Pacer rule: a late start skips ahead, no burst
-                overruns += 1
-                due = now
-            due += period
-            sent[k] = time.perf_counter()
-            stamp = k.to_bytes(8, "little")
-            for pub in obs:
-                pub.put(stamp + obs_bytes[8:])
-            truth.put(truth_bytes)
-        time.sleep(2 * period)  # the last answers
-        s.put("bare/robot/hub/stop", b"")
+                if now < due:
+                    time.sleep(due - now)
+                    now = time.perf_counter()
+                if now - due > 0.5 * period:  # the world's Pacer rule: a late start skips ahead, no burst
+                    overruns += 1
+                    due = now
+                due += period
+                sent[k] = time.perf_counter()
+                current = k
+                stamp = k.to_bytes(8, "little")
+                for pub in obs:
+                    pub.put(stamp + obs_bytes[8:])
+                truth.put(truth_bytes)
+            time.sleep(2 * period)  # the last answers
+        finally:
+            s.put("bare/robot/hub/stop", b"")  # the receiving loop below ends whatever happened here
 
     pacer = threading.Thread(target=pace)
     pacer.start()
     latencies: list[float] = []
-    on_time = 0
+    on_time = late = 0
     while True:
         sample = inbox.recv()
         key = str(sample.key_expr)
         if key.endswith("/stop"):
             break
         if key.endswith("/cmd"):
-            latency = time.perf_counter() - sent[int.from_bytes(sample.payload.to_bytes()[:8], "little")]
+            k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
+            if k != current:
+                late += 1
+                continue
+            latency = time.perf_counter() - sent[k]
             latencies.append(latency)
             on_time += latency <= period
     pacer.join()
     rate = ticks / (time.perf_counter() - started - 2 * period)
-    return Paced(latencies, on_time, ticks * len(obs), overruns, rate)
+    return Paced(latencies, on_time, late, ticks * len(obs), overruns, rate, 0.0)
 
 
 def scenario_file(n: int, tmp: str) -> Path:

@@ -25,24 +25,19 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
     path = bundled("column")
-    walls = []
-    for _ in range(args.repeat):
-        started = time.perf_counter()
-        subprocess.run(
-            [sys.executable, "-m", "formation.deploy.cli", "simulate", str(path)], check=True, capture_output=True
-        )
-        walls.append(time.perf_counter() - started)
 
-    def best(argv: list[str]) -> float:
+    def timed(argv: list[str]) -> list[float]:
+        """Wall seconds of --repeat runs of a command, process start to exit."""
         times = []
         for _ in range(args.repeat):
             started = time.perf_counter()
             subprocess.run(argv, check=True, capture_output=True)
             times.append(time.perf_counter() - started)
-        return min(times)
+        return times
 
-    helps = best([sys.executable, "-m", "formation.deploy.cli", "--help"])
-    floor = best([sys.executable, "-c", "pass"])
+    walls = timed([sys.executable, "-m", "formation.deploy.cli", "simulate", str(path)])
+    helps = min(timed([sys.executable, "-m", "formation.deploy.cli", "--help"]))
+    floor = min(timed([sys.executable, "-c", "pass"]))
     sc = load_scenario(path)
     sim = min(simulate(sc).wall_time for _ in range(args.repeat))
     config = sc.world_config()

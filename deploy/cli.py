@@ -464,7 +464,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from formation.deploy.compiled import build
+    from formation.deploy.compiled import build, engine
     from formation.deploy.scenario import load_scenario
     from formation.deploy.sweep import dask_executor, heatmap, local_executor, parse_axis, sweep
     from formation.world.faults import refuse_process_faults
@@ -478,14 +478,16 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise ScenarioError("--workers", "N", f"must be at least 1, got {args.workers}")
     path = _scenario_path(args)
     refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
-    if args.scheduler and args.engine == "compiled":
+    # By default the engine this process runs; a cluster's workers run their own install, interpreted.
+    chosen = args.engine or ("python" if args.scheduler else engine())
+    if args.scheduler and chosen == "compiled":
         raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")
-    started = time.perf_counter()
     if args.scheduler:
         executor = dask_executor(args.scheduler)
     else:
-        executor = local_executor(args.workers, build(quiet=False) if args.engine == "compiled" else None)
-    doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, args.engine)
+        executor = local_executor(args.workers, build(quiet=False) if chosen == "compiled" else None)
+    started = time.perf_counter()  # after the build: wall_time is the sweep's own
+    doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, chosen)
     doc["wall_time"] = time.perf_counter() - started
     png = heatmap(doc, axes, Path(args.out)) if axes else None
     if args.json:
@@ -645,8 +647,9 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--workers", type=int, default=2, help="local worker processes (2)")
     swp.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:8786)")
     swp.add_argument(
-        "--engine", choices=ENGINES, default="python",
-        help="compiled: the same core compiled by mypyc, built once into the cache (python)",
+        "--engine", choices=ENGINES,
+        help="compiled: the same core compiled by mypyc, built once into the cache (default: the engine this "
+        "process runs, python unless a build is on PYTHONPATH)",
     )  # fmt: skip
     swp.add_argument("--out", default="sweep.png", metavar="PNG", help="heatmap file, with --vary (sweep.png)")
     swp.add_argument("--json", action="store_true", help="print one JSON document")

@@ -13,13 +13,9 @@ checks that a sweep gives the same document both ways.
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import os
-import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 from formation.protocol.errors import FormationError
@@ -41,6 +37,8 @@ CORE = (
     "deploy/simulate.py",
 )
 """What one tick runs (the world's tick and every robot's step), compiled; the rest stays interpreted."""
+STALE_BUILD = 3600.0
+"""Seconds after which a leftover `.build-*` directory (a failed or killed build) is removed by the next build."""
 DONE = "complete"
 """Written last into a finished build: a directory without it is an interrupted build, never used."""
 ENGINES = ("python", "compiled")
@@ -83,9 +81,16 @@ def _mypy_version() -> str:
     return __version__
 
 
+def _cflags() -> str:
+    # No fused multiply-add: the compiled modules then round as CPython does (the user's own flags come first).
+    return f"{os.environ.get('CFLAGS', '')} -ffp-contract=off".strip()
+
+
 def build_key(files: dict[str, bytes]) -> str:
+    import hashlib
+
     digest = hashlib.sha256()
-    digest.update(f"{sys.version}|{sys.platform}|{_mypy_version()}|{'|'.join(CORE)}".encode())
+    digest.update(f"{sys.version}|{sys.platform}|{_mypy_version()}|{_cflags()}|{'|'.join(CORE)}".encode())
     for name in sorted(files):
         digest.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
     return digest.hexdigest()[:20]
@@ -93,11 +98,27 @@ def build_key(files: dict[str, bytes]) -> str:
 
 def build(root: Path | None = None, quiet: bool = True) -> Path:
     """The directory of a compiled build of this installation's sources, built now if the cache lacks it."""
+    try:
+        return _build(root, quiet)
+    except OSError as exc:  # an unwritable cache, a file where the cache should be, a full disk
+        where = exc.filename or (root or cache_root())
+        raise CompileError(f"cannot build the compiled engine in {where}: {exc.strerror or exc}") from None
+
+
+def _build(root: Path | None, quiet: bool) -> Path:
+    import shutil
+    import subprocess
+    import tempfile
+    import time
+
     files = _sources()
     target = (root or cache_root()) / build_key(files)
     if (target / DONE).exists():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
+    for old in target.parent.glob(".build-*"):
+        if time.time() - old.stat().st_mtime > STALE_BUILD:
+            shutil.rmtree(old, ignore_errors=True)
     if not quiet:
         print(f"building the compiled engine into {target} (once per source version)", file=sys.stderr)
     work = Path(tempfile.mkdtemp(prefix=".build-", dir=target.parent))
@@ -111,7 +132,7 @@ def build(root: Path | None = None, quiet: bool = True) -> Path:
         (work / "formation" / "__init__.py").write_text('"""formation, compiled by mypyc (deploy/compiled.py)."""\n')
         # Third-party modules without type information (msgpack, zenoh, mcap) are Any to mypyc.
         (work / "mypy.ini").write_text("[mypy]\nignore_missing_imports = True\n")
-        env = {**os.environ, "CFLAGS": f"{os.environ.get('CFLAGS', '')} -ffp-contract=off".strip()}
+        env = {**os.environ, "CFLAGS": _cflags()}
         env.pop("MYPYPATH", None)
         log = work / "mypyc.log"
         with log.open("wb") as out:
@@ -126,6 +147,9 @@ def build(root: Path | None = None, quiet: bool = True) -> Path:
             raise CompileError(f"mypyc could not build the compiled engine ({first}); full log in {log}")
         shutil.rmtree(work / "build", ignore_errors=True)
         (work / DONE).write_text(" ".join(CORE) + "\n")
+        work.chmod(0o755)  # mkdtemp made it private; a shared cache is read by others
+        if target.exists() and not (target / DONE).exists():
+            shutil.rmtree(target)  # what is left of a build someone deleted in part: never used, replaced
         try:
             os.replace(work, target)
         except OSError:
@@ -142,9 +166,3 @@ def engine() -> str:
     """Which engine this process is running: "compiled" when the agent step was imported from a mypyc build."""
     module = importlib.import_module("formation.agents.agent")
     return "python" if str(module.__file__).endswith(".py") else "compiled"
-
-
-def pythonpath(build_dir: Path) -> str:
-    """PYTHONPATH that puts the build ahead of the installation (and keeps what was there)."""
-    previous = os.environ.get("PYTHONPATH")
-    return str(build_dir) if not previous else f"{build_dir}{os.pathsep}{previous}"

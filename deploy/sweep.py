@@ -93,7 +93,10 @@ def trial(job: Job) -> tuple[bool, bool, float]:
 
     running = engine()
     if running != job.engine:
-        raise CompileError(f"a sweep worker runs the {running} engine, not the {job.engine} one it was given")
+        raise CompileError(
+            f"a sweep worker runs the {running} engine, not the {job.engine} one it was given (a compiled build on "
+            "PYTHONPATH? give the same --engine, or unset PYTHONPATH)"
+        )
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
 
@@ -138,7 +141,8 @@ def local_executor(workers: int = 2, build: Path | None = None) -> Executor:
     def run(fn: Callable[[Job], tuple[bool, bool, float]], jobs: list[Job]) -> Iterable[tuple[bool, bool, float]]:
         context = multiprocessing.get_context("spawn")
         # A spawned worker takes its import path from this process's sys.path when it starts, and a spawn
-        # pool starts all its workers at construction: the build is on the path for exactly that moment.
+        # pool starts all its workers at construction: the build is on the path for exactly that moment. (A
+        # worker the pool restarted later would run the installed modules; the engine check in `trial` says so.)
         if build is not None:
             sys.path.insert(0, str(build))
         try:

@@ -7,7 +7,8 @@ import math
 from collections.abc import Sequence
 
 BRUTE_FORCE_MAX = 16
-"""Up to this many points a look at every pair is cheaper than building the grid (same answer either way)."""
+"""Up to this many points a look at every pair is cheaper than building the grid (the same answer for finite
+coordinates: poses are always finite, the world never integrates a non-finite command)."""
 
 
 def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]]:
@@ -19,6 +20,7 @@ def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]
     if not math.isfinite(radius):
         return [[j for j in range(n) if j != i] for i in range(n)]
     if n <= BRUTE_FORCE_MAX:
+        # Each list fills in ascending order: the j < i from earlier rows, then the j > i of its own row.
         found: list[list[int]] = [[] for _ in range(n)]
         for i in range(n):
             xi, yi = points[i][0], points[i][1]
@@ -26,8 +28,6 @@ def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]
                 if math.hypot(points[j][0] - xi, points[j][1] - yi) <= radius:
                     found[i].append(j)
                     found[j].append(i)
-        for near in found:
-            near.sort()
         return found
     # Any cell at least the radius wide finds every pair in adjacent cells; a hair wider (relative, and a few
     # ulps of the coordinates), because a rounded distance can be `radius` while the exact gap is wider.

@@ -198,18 +198,30 @@ def apply_limits(
     return applied, [a != c for a, c in zip(applied, commands, strict=True)]
 
 
-def integrate(params: WorldParams, state: WorldState, applied: Sequence[tuple[float, float]]) -> WorldState:
-    """Advance every robot by one tick under its applied command (in ids order), held over the tick."""
-    poses = _advance(params.dt, state.poses, applied)
-    return replace(state, tick=state.tick + 1, poses=poses, velocities=tuple(applied))
-
-
-def _advance(dt: float, poses: Sequence[Pose], applied: Sequence[tuple[float, float]]) -> tuple[Pose, ...]:
+def integrate(
+    params: WorldParams,
+    state: WorldState,
+    applied: Sequence[tuple[float, float]],
+    *,
+    pending: Pending | None = None,
+    close: Proximity | None = None,
+    saturated: frozenset[str] | None = None,
+) -> WorldState:
+    """Advance every robot by one tick under its applied command (in ids order), held over the tick; the
+    pipe, the close pairs and the saturated set are carried over unless given."""
     moved = []
-    for (x, y, th), (v, omega) in zip(poses, applied, strict=True):
-        nx, ny, nth = arc_step(x, y, th, v, omega, dt)
+    for (x, y, th), (v, omega) in zip(state.poses, applied, strict=True):
+        nx, ny, nth = arc_step(x, y, th, v, omega, params.dt)
         moved.append((nx, ny, wrap_angle(nth)))
-    return tuple(moved)
+    # Built directly rather than with dataclasses.replace, which costs as much again every tick.
+    return WorldState(
+        tick=state.tick + 1,
+        poses=tuple(moved),
+        pending=state.pending if pending is None else pending,
+        close=state.close if close is None else close,
+        velocities=tuple(applied),
+        saturated=state.saturated if saturated is None else saturated,
+    )
 
 
 def transmit(
@@ -376,11 +388,7 @@ def begin_tick(
 ) -> tuple[dict[str, Observation], WorldState]:
     """Every robot's observation for this tick; what arrived leaves the pipe."""
     observations, pending = observe(params, state, state.pending, rng)
-    # Built directly rather than with dataclasses.replace: this runs every tick and replace costs as much again.
-    return observations, WorldState(
-        tick=state.tick, poses=state.poses, pending=pending, close=state.close, velocities=state.velocities,
-        saturated=state.saturated,
-    )  # fmt: skip
+    return observations, replace(state, pending=pending)
 
 
 @dataclass(frozen=True, slots=True)
@@ -415,13 +423,5 @@ def finish_tick(
             detail = f"commanded ({v:.3f}, {omega:.3f}), applied ({av:.3f}, {aomega:.3f})"
             events.append(Event("saturation", t, rid, detail))
     pending = transmit(params, state.pending, state.tick, broadcasts, rng, state.poses)
-    poses = _advance(params.dt, state.poses, applied)
-    moved = WorldState(
-        tick=state.tick + 1,
-        poses=poses,
-        pending=pending,
-        close=close,
-        velocities=tuple(applied),
-        saturated=now_saturated,
-    )
+    moved = integrate(params, state, applied, pending=pending, close=close, saturated=now_saturated)
     return TickResult(moved, truth, tuple(events))

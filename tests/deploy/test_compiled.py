@@ -71,6 +71,16 @@ def test_compiled_simulate_and_sweep_give_the_interpreted_numbers(cli: Cli, tmp_
 
 
 @pytest.mark.process
+def test_a_cache_that_cannot_be_written_is_one_line_and_exit_1(cli: Cli, tmp_path: Path) -> None:
+    blocker = tmp_path / "cache"
+    blocker.write_text("a file where the cache directory should be")
+    done = cli("compile", env={**os.environ, "FORMATION_CACHE": str(blocker)})
+    assert done.returncode == 1
+    assert "cannot build the compiled engine" in done.stderr and "Traceback" not in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.process
 def test_the_compiled_engine_is_refused_on_a_cluster(cli: Cli) -> None:
     done = cli("sweep", "column", "--trials", "1", "--engine", "compiled", "--scheduler", "tcp://127.0.0.1:1")
     assert done.returncode == 2

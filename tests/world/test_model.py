@@ -31,6 +31,25 @@ def in_flight(params: WorldParams, state: WorldState, heard: dict[str, Broadcast
     return transmit(params, {}, state.tick - 1, heard, rng, state.poses)
 
 
+def test_integrate_carries_every_other_field_of_the_state() -> None:
+    """integrate builds the next state field by field (no dataclasses.replace): a field it forgot would be reset
+    to its default every tick. Every field here is away from its default, so a forgotten one fails."""
+    import dataclasses
+
+    params = WorldParams(("A",), 0.1)
+    state = WorldState(
+        7, ((1.0, 2.0, 0.3),), {9: ((),)}, frozenset({("unsafe", "A", "B")}), ((1.0, 0.0),), frozenset({"A"})
+    )
+    defaults = WorldState(0, ())
+    assert all(getattr(state, f.name) != getattr(defaults, f.name) for f in dataclasses.fields(WorldState))
+    moved = integrate(params, state, [(0.0, 0.0)])
+    advanced = {"tick", "poses", "velocities"}
+    for f in dataclasses.fields(WorldState):
+        if f.name not in advanced:
+            assert getattr(moved, f.name) == getattr(state, f.name), f.name
+    assert (moved.tick, moved.velocities) == (8, ((0.0, 0.0),))
+
+
 def test_integrate_is_the_exact_arc_and_a_zero_command_stands_still() -> None:
     params = WorldParams(("A", "B"), 0.1)
     state = WorldState(3, ((0.0, 0.0, 0.0), (5.0, 5.0, 1.0)))

@@ -13,6 +13,7 @@ checks that a sweep gives the same document both ways.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import sys
@@ -117,8 +118,9 @@ def _build(root: Path | None, quiet: bool) -> Path:
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
     for old in target.parent.glob(".build-*"):
-        if time.time() - old.stat().st_mtime > STALE_BUILD:
-            shutil.rmtree(old, ignore_errors=True)
+        with contextlib.suppress(OSError):  # another process may be removing it too
+            if time.time() - old.stat().st_mtime > STALE_BUILD:
+                shutil.rmtree(old, ignore_errors=True)
     if not quiet:
         print(f"building the compiled engine into {target} (once per source version)", file=sys.stderr)
     work = Path(tempfile.mkdtemp(prefix=".build-", dir=target.parent))

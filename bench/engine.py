@@ -62,16 +62,16 @@ def main() -> int:
     print(f"  compiled / interpreted speed: {sims['python'] / sims['compiled']:.2f}x; same summary: {same}")
 
     sweep = ["sweep", "column", "--trials", str(args.trials), "--workers", str(args.workers), "--json"]
-    walls: dict[str, float] = {}
+    sweeps: dict[str, float] = {}
     for name in engines:
         extra = ["--engine", "compiled"] if name == "compiled" else []
-        walls[name], docs[name] = timed([*sweep, *extra], env)
+        sweeps[name], docs[name] = timed([*sweep, *extra], env)
     same_sweep = docs["python"] == docs["compiled"]
     same &= same_sweep
     print(f"sweep column.toml, {args.trials} trials of 200 s on {args.workers} workers, target 1000 trials <= 60 s:")
-    for name, wall in walls.items():
+    for name, wall in sweeps.items():
         print(f"  {name:9} {wall:7.1f} s   -> {wall * 1000 / args.trials:7.0f} s per 1000 trials")
-    print(f"  compiled / interpreted speed: {walls['python'] / walls['compiled']:.2f}x; same table: {same_sweep}")
+    print(f"  compiled / interpreted speed: {sweeps['python'] / sweeps['compiled']:.2f}x; same table: {same_sweep}")
     row = docs["compiled"]["rows"][0]
     print(f"  contact-free {100 * row['contact_free']:.1f} %, converged {100 * row['converged']:.1f} %")
     if not same:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -23,7 +24,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from runtime import cpu_seconds, hub, log_sizes
+from runtime import cpu_seconds, log_sizes, paced_hub
 
 
 def peak_rss(pid: int) -> int | None:
@@ -126,7 +127,7 @@ def main() -> int:
 
             path = bundled(args.scenario) if args.scenario in bundled_names() else Path(args.scenario)
             dt = load_scenario(path, sets[1::2]).run.dt
-            bare = hub(len(doc["robots"]), doc["ticks"], log_sizes(Path(f"{tmp}/run.mcap")), period=dt)
+            bare = paced_hub(len(doc["robots"]), doc["ticks"], log_sizes(Path(f"{tmp}/run.mcap")), dt)
     robots = [kb for role, kb in sampler.peaks.items() if role.startswith("agent")]
     print(f"formation run {args.scenario} --clock {args.clock}: {len(doc['robots'])} robots, {doc['ticks']} ticks")
     rate = doc["ticks"] / doc["wall_time"]
@@ -160,18 +161,18 @@ def main() -> int:
     for role in ("world", "record", "router", "run"):
         if role in sampler.peaks:
             print(f"  peak RSS of {role}: {sampler.peaks[role] / 1024:.1f} MB")
-    if bare is not None and not isinstance(bare, float):
+    if bare is not None:
         missing = bare.expected - bare.on_time
         print(
             f"bare paced Zenoh loop, same processes, dt, ticks and message sizes: {bare.rate:.1f} ticks/s, "
             f"{missing} of {bare.expected} answers not within their tick ({100 * missing / bare.expected:.1f} %; "
             f"{bare.late} after the next tick went out), {bare.overruns} overruns; "
-            f"latency (answers within their tick, as the world counts) p50 {bare.percentile(0.5):.4f} s, "
-            f"p99 {bare.percentile(0.99):.4f} s; bare robots' CPU "
+            f"latency (answers within their tick, as the world counts) p50 {bare.latency['p50']:.4f} s, "
+            f"p99 {bare.latency['p99']:.4f} s; bare robots' CPU "
             f"{1e3 * bare.robot_cpu / (bare.expected or 1):.2f} ms per robot-tick"
         )
         if doc.get("latency"):
-            ratio = doc["latency"]["p99"] / bare.percentile(0.99)
+            ratio = doc["latency"]["p99"] / (bare.latency["p99"] or math.inf)
             print(f"  p99 ratio formation run / bare: {ratio:.2f} (target <= 2)")
     return 0
 

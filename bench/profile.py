@@ -27,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from processes import fleet_processes
+from runtime import cpu_seconds
 
 RATE = 200
 """py-spy samples per second."""
@@ -44,12 +45,6 @@ def leaf_shares(raw: Path) -> tuple[int, collections.Counter[str]]:
         counts[leaf] += int(n)
         total += int(n)
     return total, counts
-
-
-def cpu_seconds(pid: int) -> float:
-    """User plus system CPU time of a process, all its threads (zenoh's own included), from /proc."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def spy(pid: int, seconds: float, raw: Path) -> subprocess.Popen[bytes]:
@@ -92,12 +87,12 @@ def main() -> int:
             kind = "robot" if role.startswith("agent") else {"record": "recorder", "run": "launcher"}.get(role, role)
             chosen.setdefault(kind, pid)
         spies = {kind: spy(pid, args.seconds, out / f"{kind}.txt") for kind, pid in chosen.items()}
-        cpu_before = {kind: cpu_seconds(pid) for kind, pid in chosen.items()}
+        cpu_before = {kind: cpu_seconds(pid) or 0.0 for kind, pid in chosen.items()}
         started = time.monotonic()
         for sampler in spies.values():
             sampler.wait(args.seconds + 60)
         elapsed = time.monotonic() - started
-        cpu = {kind: (cpu_seconds(pid) - cpu_before[kind]) / elapsed for kind, pid in chosen.items()}
+        cpu = {kind: ((cpu_seconds(pid) or 0.0) - cpu_before[kind]) / elapsed for kind, pid in chosen.items()}
     finally:
         run.send_signal(2)
         try:

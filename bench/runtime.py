@@ -15,9 +15,9 @@ hub and robots, a polled FIFO in the recorder).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
-import math
 import os
 import statistics
 import subprocess
@@ -25,6 +25,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,10 +62,10 @@ def robot(endpoint: str, rid: str, pose_size: int, cmd_size: int, echo: bool = F
 
     with zenoh.open(_cfg(connect=endpoint)) as s:
         inbox = s.declare_subscriber(f"bare/world/{rid}/*", zenoh.handlers.FifoChannel(4096))
-        block = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-        pose = s.declare_publisher(f"bare/robot/{rid}/pose", **block)
-        cmd = s.declare_publisher(f"bare/robot/{rid}/cmd", **block)
-        from formation.protocol.transport import await_tokens
+        from formation.protocol.transport import BLOCKING, await_tokens
+
+        pose = s.declare_publisher(f"bare/robot/{rid}/pose", **BLOCKING)
+        cmd = s.declare_publisher(f"bare/robot/{rid}/cmd", **BLOCKING)
 
         await_tokens(s, {"bare/service/recorder"}, 30.0, rid)
         token = s.liveliness().declare_token(f"bare/alive/{rid}")
@@ -126,23 +127,37 @@ class Paced:
     robot_cpu: float
     """CPU seconds of all the bare robot processes over the paced ticks."""
 
-    def percentile(self, q: float) -> float:
-        ordered = sorted(self.latencies)
-        return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))] if ordered else math.inf
+    @property
+    def latency(self) -> dict[str, float | None]:
+        """p50 and p99, computed as the world computes its own (protocol.stats.percentiles)."""
+        from formation.protocol.stats import percentiles
+
+        return percentiles(self.latencies)
 
 
-def hub(n: int, ticks: int, sizes: Sizes, period: float | None = None) -> float | Paced:
-    """The bare loop with n robots: lockstep (the next tick once every answer is in; returns ticks/s), or with
-    `period`, paced by the wall clock like the realtime world (a thread publishes each tick at its deadline,
-    skipping ahead after a late start instead of bursting; returns the latencies of the answers)."""
+@dataclass
+class BareFleet:
+    """A started bare fleet: the hub's session, its inbox of answers, one observation publisher per robot."""
+
+    session: Any
+    inbox: Any
+    obs: list[Any]
+    truth: Any
+    obs_bytes: bytes
+    truth_bytes: bytes
+    robots: list[subprocess.Popen[bytes]]
+
+
+@contextlib.contextmanager
+def bare_fleet(n: int, sizes: Sizes, echo: bool = False) -> Iterator[BareFleet]:
+    """A router, a recorder and n bare robots, all started and heard from; ended and reaped on the way out."""
     import zenoh
 
-    from formation.protocol.transport import await_tokens, free_port
+    from formation.protocol.transport import BLOCKING, await_tokens, free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     ids = [f"r{i}" for i in range(n)]
     me = [sys.executable, __file__]
-    echo = ["echo"] if period is not None else []
     with tempfile.TemporaryDirectory() as tmp:
         procs = [subprocess.Popen([*me, "router", endpoint])]
         try:
@@ -157,31 +172,16 @@ def hub(n: int, ticks: int, sizes: Sizes, period: float | None = None) -> float 
             with s:
                 inbox = s.declare_subscriber("bare/robot/**", zenoh.handlers.FifoChannel(1 << 16))
                 procs.append(subprocess.Popen([*me, "recorder", endpoint, f"{tmp}/bare.mcap"]))
-                procs += [
-                    subprocess.Popen([*me, "robot", endpoint, rid, str(sizes.pose), str(sizes.cmd), *echo])
+                flag = ["echo"] if echo else []
+                robots = [
+                    subprocess.Popen([*me, "robot", endpoint, rid, str(sizes.pose), str(sizes.cmd), *flag])
                     for rid in ids
                 ]
+                procs += robots
                 await_tokens(s, {f"bare/alive/{rid}" for rid in ids} | {"bare/service/recorder"}, 120.0, "hub")
-                block = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
-                obs = [s.declare_publisher(f"bare/world/{rid}/obs", **block) for rid in ids]
-                truth = s.declare_publisher("bare/world/truth", **block)
-                obs_bytes, truth_bytes = b"o" * sizes.obs, b"t" * sizes.truth
-                started = time.perf_counter()
-                result: float | Paced
-                if period is None:
-                    for _ in range(ticks):
-                        for pub in obs:
-                            pub.put(obs_bytes)
-                        for _ in range(2 * n):
-                            inbox.recv()
-                        truth.put(truth_bytes)
-                    result = ticks / (time.perf_counter() - started)
-                else:
-                    robots = procs[2:]
-                    before = sum(cpu_seconds(p.pid) or 0.0 for p in robots)
-                    paced = _paced(s, inbox, obs, truth, obs_bytes, truth_bytes, ticks, period, started)
-                    used = sum(cpu_seconds(p.pid) or 0.0 for p in robots) - before
-                    result = dataclasses.replace(paced, robot_cpu=used)
+                obs = [s.declare_publisher(f"bare/world/{rid}/obs", **BLOCKING) for rid in ids]
+                truth = s.declare_publisher("bare/world/truth", **BLOCKING)
+                yield BareFleet(s, inbox, obs, truth, b"o" * sizes.obs, b"t" * sizes.truth, robots)
                 s.put("bare/event/end", b"")
                 for rid in ids:
                     s.put(f"bare/world/{rid}/end", b"")
@@ -192,16 +192,36 @@ def hub(n: int, ticks: int, sizes: Sizes, period: float | None = None) -> float 
                 if p.poll() is None:
                     p.kill()
                     p.wait()
-    return result
 
 
-def _paced(
-    s: Any, inbox: Any, obs: list[Any], truth: Any, obs_bytes: bytes, truth_bytes: bytes, ticks: int, period: float,
-    started: float,
-) -> Paced:  # fmt: skip
+def hub(n: int, ticks: int, sizes: Sizes) -> float:
+    """Ticks/s of the bare lockstep loop with n robots: the next tick once every answer is in."""
+    with bare_fleet(n, sizes) as fleet:
+        started = time.perf_counter()
+        for _ in range(ticks):
+            for pub in fleet.obs:
+                pub.put(fleet.obs_bytes)
+            for _ in range(2 * n):
+                fleet.inbox.recv()
+            fleet.truth.put(fleet.truth_bytes)
+        return ticks / (time.perf_counter() - started)
+
+
+def paced_hub(n: int, ticks: int, sizes: Sizes, period: float) -> Paced:
+    """The bare loop paced by the wall clock like the realtime world: a thread publishes each tick at its
+    deadline (skipping ahead after a late start instead of bursting) while this one times the answers."""
+    with bare_fleet(n, sizes, echo=True) as fleet:
+        before = sum(cpu_seconds(p.pid) or 0.0 for p in fleet.robots)
+        paced = _paced(fleet, ticks, period)
+        used = sum(cpu_seconds(p.pid) or 0.0 for p in fleet.robots) - before
+        return dataclasses.replace(paced, robot_cpu=used)
+
+
+def _paced(fleet: BareFleet, ticks: int, period: float) -> Paced:
     sent: dict[int, float] = {}
     overruns = 0
     current = -1
+    started = time.perf_counter()
 
     def pace() -> None:
         nonlocal overruns, current
@@ -219,19 +239,19 @@ def _paced(
                 sent[k] = time.perf_counter()
                 current = k
                 stamp = k.to_bytes(8, "little")
-                for pub in obs:
-                    pub.put(stamp + obs_bytes[8:])
-                truth.put(truth_bytes)
+                for pub in fleet.obs:
+                    pub.put(stamp + fleet.obs_bytes[8:])
+                fleet.truth.put(fleet.truth_bytes)
             time.sleep(2 * period)  # the last answers
         finally:
-            s.put("bare/robot/hub/stop", b"")  # the receiving loop below ends whatever happened here
+            fleet.session.put("bare/robot/hub/stop", b"")  # the receiving loop below ends whatever happened here
 
     pacer = threading.Thread(target=pace)
     pacer.start()
     latencies: list[float] = []
     on_time = late = 0
     while True:
-        sample = inbox.recv()
+        sample = fleet.inbox.recv()
         key = str(sample.key_expr)
         if key.endswith("/stop"):
             break
@@ -245,7 +265,7 @@ def _paced(
             on_time += latency <= period
     pacer.join()
     rate = ticks / (time.perf_counter() - started - 2 * period)
-    return Paced(latencies, on_time, late, ticks * len(obs), overruns, rate, 0.0)
+    return Paced(latencies, on_time, late, ticks * len(fleet.obs), overruns, rate, 0.0)
 
 
 def scenario_file(n: int, tmp: str) -> Path:
@@ -306,9 +326,7 @@ def main() -> int:
             for _ in range(args.repeat):
                 rate, total, sizes = runtime(path, args.ticks)
                 rates.append(rate)
-                ceiling = hub(n, args.ticks, sizes)
-                assert isinstance(ceiling, float)
-                ceilings.append(ceiling)
+                ceilings.append(hub(n, args.ticks, sizes))
                 print(
                     f"n={n:3d}  run {rate:7.0f} ticks/s ({total:.1f} s end to end)   bare {ceilings[-1]:7.0f} ticks/s"
                     f"   (obs {sizes.obs} B, pose {sizes.pose} B, cmd {sizes.cmd} B, truth {sizes.truth} B)",

@@ -3,8 +3,8 @@
 Nothing here is a second copy of a law. `build` copies this installation's `formation` sources into a
 cache directory, compiles the per-tick modules (CORE) with mypyc from exactly those files, and returns a
 directory to put first on PYTHONPATH: every `formation.*` import then resolves there, compiled where CORE
-says and interpreted elsewhere. The directory's name is a hash of the sources, the Python and the mypy
-version, so an edit to any source builds a new one and a stale build is never used.
+says and interpreted elsewhere. The directory's name is a hash of the sources, the Python, the mypy version
+and the C flags, so an edit to any source builds a new one and a stale build is never used.
 
 Floating point: the C compiler is told not to contract a * b + c into a fused multiply-add (it would on
 CPUs that have one), so the compiled modules compute the same doubles as CPython. tests/deploy/test_compiled.py

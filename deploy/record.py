@@ -86,11 +86,10 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
                         roster = _roster(sample.payload.to_bytes()) or roster
                     elif key == end_key and ending_at is None:
                         ending_at = time.monotonic() + END_LIMIT
+                writer.maybe_flush()
                 if wrote:
                     last_heard = time.monotonic()
-                    writer.maybe_flush()
                     continue
-                writer.maybe_flush()
                 now = time.monotonic()
                 if ending_at is not None and (now > ending_at or now - (last_heard or now) > END_GRACE):
                     break

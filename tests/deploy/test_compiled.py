@@ -31,12 +31,15 @@ def test_a_worker_on_the_wrong_engine_refuses_the_job() -> None:
         trial(job)
 
 
-def test_the_build_key_follows_every_source_byte() -> None:
+def test_the_build_key_follows_every_source_byte_and_the_c_flags(monkeypatch: pytest.MonkeyPatch) -> None:
     files = {"agents/laws.py": b"x = 1\n", "deploy/scenarios/column.toml": b"[run]\n"}
+    monkeypatch.delenv("CFLAGS", raising=False)
     key = build_key(files)
     assert key == build_key(dict(reversed(files.items())))
     assert key != build_key({**files, "agents/laws.py": b"x = 2\n"})
     assert key != build_key({**files, "agents/extra.py": b""})
+    monkeypatch.setenv("CFLAGS", "-O1")
+    assert build_key(files) != key
 
 
 @pytest.mark.process

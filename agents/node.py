@@ -51,9 +51,17 @@ class WorldWatchdog(threading.Thread):
             self._event("world_back", obs.t, "observations again: control resumes")
 
     def run(self) -> None:
-        while not self.stopping.wait(min(0.05, self.timeout / 4)):
+        poll = min(0.05, self.timeout / 4)
+        wait = poll
+        while not self.stopping.wait(wait):
+            wait = poll
             last = self.last
-            if last is None or self.silent or time.monotonic() - self.last_heard < self.timeout:
+            if last is None or self.silent:
+                continue
+            quiet = time.monotonic() - self.last_heard
+            if quiet < self.timeout:
+                # Wake when the newest observation turns `timeout` old, not every tick: 100 robots share 2 cores.
+                wait = self.timeout - quiet
                 continue
             self.silent = True
             self.cmd_pub.put(

@@ -34,7 +34,7 @@ def test_the_watchdog_holds_the_robot_only_once_the_world_has_been_quiet_for_its
             quiet = time.monotonic() - last_heard
             command = decode_command(hold.payload.to_bytes())
             assert (command.mode, command.v, command.omega, command.tick) == ("hold", 0.0, 0.0, 49)
-            assert timeout - 0.06 <= quiet <= timeout + 0.5  # not before the timeout (less the last sleep), nor long after
+            assert timeout - 0.06 <= quiet <= timeout + 0.5  # not early (less the last sleep), nor late
             assert decode_event(events.recv().payload.to_bytes()).kind == "world_silent"
             watchdog.heard(Observation("F1", 50, 2.5, 0.0, 0.0, 0.0))
             assert decode_event(events.recv().payload.to_bytes()).kind == "world_back"

@@ -47,11 +47,15 @@ class Verdict:
     divergence: Divergence | None
     missing: dict[str, int]
     """Per robot, observations whose command is not in the log (not checked)."""
+    undecodable: int = 0
+    """Observation, command and pose samples that did not decode (damaged, or of another wire version)."""
 
 
-def _recorded(path: Path) -> dict[str, dict[str, dict[int, Any]]]:
-    """Per robot: its observations, commands and broadcasts by tick, decoded, from every segment."""
+def _recorded(path: Path) -> tuple[dict[str, dict[str, dict[int, Any]]], int]:
+    """Per robot: its observations, commands and broadcasts by tick, decoded, from every segment; and how many
+    such samples did not decode."""
     found: dict[str, dict[str, dict[int, Any]]] = {}
+    undecodable = 0
     decoders: dict[str, Any] = {"obs": decode_observation, "cmd": decode_command, "pose": decode_broadcast}
     every = (r for part in segments(path) for r in LogRecords(part).messages())
     for record in every:
@@ -62,16 +66,17 @@ def _recorded(path: Path) -> dict[str, dict[str, dict[int, Any]]]:
         try:
             message = decoders[parts[3]](record[2].data)
         except DecodeError:
+            undecodable += 1
             continue
         found.setdefault(parts[2], {"obs": {}, "cmd": {}, "pose": {}})[parts[3]].setdefault(message.tick, message)
-    return found
+    return found, undecodable
 
 
 def verify(path: str | Path, overrides: Sequence[str] = ()) -> Verdict:
     path = Path(path)
     log = read_run(path)
     scenario = scenario_from_log(log, tuple(overrides))
-    recorded = _recorded(path)
+    recorded, undecodable = _recorded(path)
     checked: dict[str, int] = {}
     missing: dict[str, int] = {}
     first: Divergence | None = None
@@ -104,7 +109,7 @@ def verify(path: str | Path, overrides: Sequence[str] = ()) -> Verdict:
                 if first is None or (found.tick, found.robot) < (first.tick, first.robot):
                     first = found
                 break
-    return Verdict(checked, first, missing)
+    return Verdict(checked, first, missing, undecodable)
 
 
 def _compare(

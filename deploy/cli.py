@@ -394,7 +394,9 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         print(f"verify: DIVERGED at {verdict.divergence}", file=sys.stderr)
         return 1
     if not any(verdict.robots.values()):
-        print("verify: nothing to check (no observations with commands in the log)", file=sys.stderr)
+        bad = verdict.undecodable
+        why = f"; {bad} robot samples did not decode (another wire version?)" if bad else ""
+        print(f"verify: nothing to check (no observations with commands in the log{why})", file=sys.stderr)
         return 1
     skipped = sum(verdict.missing.values())
     print(f"verify: ok, every recorded command recomputed exactly (ticks checked: {checked}; {skipped} unanswered)")

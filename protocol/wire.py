@@ -3,12 +3,18 @@
 Every payload is a msgpack map with `version` and `type`. Decoders treat their input as untrusted:
 bounded sizes, exact types, finite numbers, known modes; anything else raises `DecodeError`, which a
 process counts and drops. A decoder never raises anything else.
+
+A robot's state (its broadcast) travels as one positional array, `STATE_FIELDS` in order: in a pose message
+its `ref` slot holds the relayed reference state (another such array, whose own `ref` is nil); in an
+observation it holds an index into the observation's `refs`, where each distinct relayed state is written
+once, however many neighbours relay it.
 """
 
 from __future__ import annotations
 
 import math
-from operator import itemgetter
+import struct
+from dataclasses import fields
 from typing import Any
 
 import msgpack
@@ -17,39 +23,54 @@ from formation.protocol.errors import DecodeError
 from formation.protocol.messages import MODES, Broadcast, Command, Event, Observation, Truth
 
 VERSION = 1
+"""The version of every message type whose layout has not changed since the first."""
+STATE_VERSION = 2
+"""The version of the two messages that carry states, pose and obs (version 1 wrote each state as a map and
+repeated a relayed state in every neighbour that relayed it)."""
+VERSIONS = {"pose": STATE_VERSION, "obs": STATE_VERSION}
 MAX_PAYLOAD = 1 << 20
 MAX_NEIGHBOURS = 1024
 MAX_LEADERS = 8
 MAX_TEXT = 256
 MAX_COORD = 1e9
 MAX_TICK = 1 << 53
+STATE_FIELDS = tuple(f.name for f in fields(Broadcast))
+"""The positions of a state's array: Broadcast's own fields, in its order."""
+_STATE_LEN = len(STATE_FIELDS)
 
 
-def _pose_map(b: Broadcast) -> dict[str, Any]:
-    doc = {
-        "id": b.id,
-        "tick": b.tick,
-        "t": b.t,
-        "x": b.x,
-        "y": b.y,
-        "theta": b.theta,
-        "v": b.v,
-        "omega": b.omega,
-        "priority": b.priority,
-        "mode": b.mode,
-        "leaders": list(b.leaders),
-    }
-    if b.ref is not None:
-        doc["ref"] = _pose_map(b.ref)
-    if b.lead:
-        doc["lead"] = True
-    if b.stuck:
-        doc["stuck"] = True
-    return doc
+def _state_row(b: Broadcast, ref: Any) -> list[Any]:
+    return [
+        b.id,
+        b.tick,
+        b.t,
+        b.x,
+        b.y,
+        b.theta,
+        b.v,
+        b.omega,
+        b.priority,
+        b.mode,
+        list(b.leaders),
+        ref,
+        b.lead,
+        b.stuck,
+    ]
+
+
+_FLOATS = struct.Struct("<6d")
+
+
+def _exact_key(b: Broadcast) -> tuple[Any, ...]:
+    """Equal only for bit-identical states: -0.0 is not 0.0 here, as it is not to atan2."""
+    floats = _FLOATS.pack(b.t, b.x, b.y, b.theta, b.v, b.omega)
+    return (b.id, b.tick, b.priority, b.mode, b.leaders, b.lead, b.stuck, floats)
 
 
 def encode_broadcast(b: Broadcast) -> bytes:
-    return _pack({"version": VERSION, "type": "pose", **_pose_map(b)})
+    # A relayed state carries no relay of its own (one level deep): its `ref` is written nil.
+    ref = None if b.ref is None else _state_row(b.ref, None)
+    return _pack({"version": STATE_VERSION, "type": "pose", "state": _state_row(b, ref)})
 
 
 def encode_command(c: Command) -> bytes:
@@ -59,9 +80,21 @@ def encode_command(c: Command) -> bytes:
 
 
 def encode_observation(o: Observation) -> bytes:
+    slots: dict[tuple[Any, ...], int] = {}
+    refs: list[list[Any]] = []
+    rows = []
+    for b in o.neighbours:
+        slot = None
+        if b.ref is not None:
+            key = _exact_key(b.ref)
+            slot = slots.get(key)
+            if slot is None:
+                slot = slots[key] = len(refs)
+                refs.append(_state_row(b.ref, None))
+        rows.append(_state_row(b, slot))
     return _pack(
         {
-            "version": VERSION,
+            "version": STATE_VERSION,
             "type": "obs",
             "id": o.id,
             "tick": o.tick,
@@ -69,7 +102,8 @@ def encode_observation(o: Observation) -> bytes:
             "x": o.x,
             "y": o.y,
             "theta": o.theta,
-            "neighbours": [_pose_map(b) for b in o.neighbours],
+            "neighbours": rows,
+            "refs": refs,
         }
     )
 
@@ -123,7 +157,7 @@ def _pack(doc: dict[str, Any]) -> bytes:
 
 def decode_broadcast(data: bytes) -> Broadcast:
     doc = _envelope(data, "pose")
-    return _broadcast(doc, "")
+    return _state(doc.get("state"), "state.", None)
 
 
 def decode_command(data: bytes) -> Command:
@@ -134,10 +168,9 @@ def decode_command(data: bytes) -> Command:
 
 def decode_observation(data: bytes) -> Observation:
     doc = _envelope(data, "obs")
-    raw = doc.get("neighbours")
-    if not isinstance(raw, list) or len(raw) > MAX_NEIGHBOURS:
-        raise DecodeError(f"neighbours: must be an array of at most {MAX_NEIGHBOURS}")
-    neighbours = tuple(_broadcast(_as_map(item, f"neighbours[{i}]"), f"neighbours[{i}].") for i, item in enumerate(raw))
+    rows, relayed = _array(doc, "neighbours"), _array(doc, "refs")
+    refs = tuple(_state(row, f"refs[{i}].", (), relayed=True) for i, row in enumerate(relayed))
+    neighbours = tuple(_state(row, f"neighbours[{i}].", refs) for i, row in enumerate(rows))
     t, x, y, theta = _numbers(doc, _POSE_NUMBERS[:4])
     return Observation(_text(doc, "id"), _tick(doc, "tick"), t, x, y, theta, neighbours)
 
@@ -224,11 +257,19 @@ def _envelope(data: bytes, kind: str) -> dict[str, Any]:
     except Exception as exc:  # msgpack raises many types on hostile input; all mean "not a message"
         raise DecodeError(f"not msgpack: {type(exc).__name__}") from None
     doc = _as_map(doc, "payload")
-    if doc.get("version") != VERSION or isinstance(doc.get("version"), bool):
-        raise DecodeError(f"version: expected {VERSION}, got {doc.get('version')!r:.40}")
+    version = VERSIONS.get(kind, VERSION)
+    if doc.get("version") != version or isinstance(doc.get("version"), bool):
+        raise DecodeError(f"version: expected {version}, got {doc.get('version')!r:.40}")
     if doc.get("type") != kind:
         raise DecodeError(f"type: expected {kind!r}, got {doc.get('type')!r:.40}")
     return doc
+
+
+def _array(doc: dict[str, Any], key: str) -> list[Any]:
+    value = doc.get(key)
+    if not isinstance(value, list) or len(value) > MAX_NEIGHBOURS:
+        raise DecodeError(f"{key}: must be an array of at most {MAX_NEIGHBOURS}")
+    return value
 
 
 def _as_map(value: Any, where: str) -> dict[str, Any]:
@@ -240,16 +281,12 @@ def _as_map(value: Any, where: str) -> dict[str, Any]:
 _POSE_NUMBERS = ("t", "x", "y", "theta", "v", "omega")
 
 
-_BROADCAST_FIELDS = itemgetter("id", "tick", "t", "x", "y", "theta", "v", "omega", "priority", "mode", "leaders")
-
-
-def _plain_broadcast(doc: dict[str, Any], relayed: bool) -> Broadcast | None:
-    """The broadcast, when every field has exactly the type and range `_broadcast` accepts without conversion
-    (what the encoder writes); None otherwise, and `_broadcast` then checks field by field and names the fault."""
-    try:
-        rid, tick, t, x, y, theta, v, omega, priority, mode, leaders = _BROADCAST_FIELDS(doc)
-    except KeyError:
+def _plain_state(row: Any, refs: tuple[Broadcast, ...] | None, relayed: bool) -> Broadcast | None:
+    """The state, when every field has exactly the type and range `_checked_state` accepts without conversion
+    (what the encoder writes); None otherwise, and `_checked_state` then checks field by field and names the fault."""
+    if type(row) is not list or len(row) != _STATE_LEN:
         return None
+    rid, tick, t, x, y, theta, v, omega, priority, mode, leaders, ref, lead, stuck = row
     top = MAX_COORD
     if not (
         type(rid) is str and 0 < len(rid) <= MAX_TEXT and type(tick) is int and 0 <= tick < MAX_TICK
@@ -257,38 +294,51 @@ def _plain_broadcast(doc: dict[str, Any], relayed: bool) -> Broadcast | None:
         and type(y) is float and -top <= y <= top and type(theta) is float and -top <= theta <= top
         and type(v) is float and -top <= v <= top and type(omega) is float and -top <= omega <= top
         and type(priority) is int and 0 <= priority < MAX_TICK and type(mode) is str and mode in _MODE_SET
-        and type(leaders) is list and len(leaders) <= MAX_LEADERS
+        and type(leaders) is list and len(leaders) <= MAX_LEADERS and type(lead) is bool and type(stuck) is bool
     ):  # fmt: skip
         return None
     for leader in leaders:
         if type(leader) is not str or len(leader) > MAX_TEXT:
             return None
-    lead, stuck = doc.get("lead", False), doc.get("stuck", False)
-    if type(lead) is not bool or type(stuck) is not bool:
-        return None
-    ref = doc.get("ref")
-    has_ref = ref is not None or "ref" in doc
-    if has_ref and (relayed or type(ref) is not dict or (ref := _plain_broadcast(ref, True)) is None):
-        return None  # a relayed state relaying another, or a ref that is not a plain broadcast
+    if ref is not None:
+        if relayed:
+            return None  # a relayed state relaying another
+        if refs is None:
+            if (ref := _plain_state(ref, None, True)) is None:
+                return None
+        elif type(ref) is int and 0 <= ref < len(refs):
+            ref = refs[ref]
+        else:
+            return None
     return Broadcast(rid, tick, t, x, y, theta, v, omega, priority, mode, tuple(leaders), ref, lead, stuck)
 
 
-def _broadcast(doc: dict[str, Any], where: str, relayed: bool = False) -> Broadcast:
-    plain = _plain_broadcast(doc, relayed)
-    return plain if plain is not None else _checked_broadcast(doc, where, relayed)
+def _state(row: Any, where: str, refs: tuple[Broadcast, ...] | None, relayed: bool = False) -> Broadcast:
+    """A state array: its `ref` slot holds a nested state when `refs` is None (a pose message), else an index
+    into `refs` (an observation); a `relayed` state has none."""
+    plain = _plain_state(row, refs, relayed)
+    return plain if plain is not None else _checked_state(row, where, refs, relayed)
 
 
-def _checked_broadcast(doc: dict[str, Any], where: str, relayed: bool) -> Broadcast:
-    leaders = doc.get("leaders")
+def _checked_state(row: Any, where: str, refs: tuple[Broadcast, ...] | None, relayed: bool) -> Broadcast:
+    if not isinstance(row, list) or len(row) != len(STATE_FIELDS):
+        raise DecodeError(f"{where[:-1]}: must be an array of the {len(STATE_FIELDS)} fields {', '.join(STATE_FIELDS)}")
+    doc = dict(zip(STATE_FIELDS, row, strict=True))
+    leaders = doc["leaders"]
     if not isinstance(leaders, list) or len(leaders) > MAX_LEADERS or not all(isinstance(s, str) for s in leaders):
         raise DecodeError(f"{where}leaders: must be an array of at most {MAX_LEADERS} strings")
     t, x, y, theta, v, omega = _numbers(doc, _POSE_NUMBERS, where)
-    ref = None
-    if "ref" in doc:
+    ref = doc["ref"]
+    if ref is not None:
         if relayed:  # a relayed state carries no relay of its own: one level, bounded size
             raise DecodeError(f"{where}ref: a relayed reference state cannot relay another")
-        ref = _checked_broadcast(_as_map(doc["ref"], f"{where}ref"), f"{where}ref.", relayed=True)
-    lead, stuck = doc.get("lead", False), doc.get("stuck", False)
+        if refs is None:
+            ref = _checked_state(ref, f"{where}ref.", None, relayed=True)
+        elif isinstance(ref, bool) or not isinstance(ref, int) or not 0 <= ref < len(refs):
+            raise DecodeError(f"{where}ref: must be nil or an index into the {len(refs)} refs")
+        else:
+            ref = refs[ref]
+    lead, stuck = doc["lead"], doc["stuck"]
     if not isinstance(lead, bool) or not isinstance(stuck, bool):
         raise DecodeError(f"{where}lead, stuck: must be booleans")
     return Broadcast(

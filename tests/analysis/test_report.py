@@ -11,9 +11,10 @@ from pathlib import Path
 import jsonschema
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Attachment, Metadata
 
 from formation.analysis.foxglove import LOG_SCHEMA, LOG_TOPIC, SCENE_PERIOD, SCENE_SCHEMA, SCENE_TOPIC
-from formation.analysis.log import LogWriter, read_run, segment_path
+from formation.analysis.log import LogRecords, LogWriter, read_run, segment_path
 from formation.analysis.report import analyze
 from formation.deploy.scenario import bundled
 from formation.deploy.simulate import simulate
@@ -131,6 +132,25 @@ def test_verify_recomputes_every_command_and_names_the_first_divergence(logs: di
     assert changed.returncode == 1
     # F1 holds at tick 0 (nothing heard yet) and tracks under the VSS law from tick 1, where K first acts.
     assert "DIVERGED at F1 tick 1: cmd.v" in changed.stderr
+
+
+def test_verify_says_when_the_robots_samples_do_not_decode(logs: dict[str, object], tmp_path: Path) -> None:
+    """A log whose pose and obs samples are of another wire version (here version 1's envelope)."""
+    older, every = tmp_path / "older.mcap", LogRecords(Path(logs["sim"]))  # type: ignore[arg-type]
+    with LogWriter(older) as writer:
+        for record in every:
+            if isinstance(record, Metadata):
+                writer.metadata(record.name, dict(record.metadata))
+            elif isinstance(record, Attachment):
+                writer.attach(record.name, record.data, record.media_type, record.log_time)
+            else:
+                _, channel, message = record
+                kind = channel.topic.rsplit("/", 1)[-1]
+                data = encode_map(kind, {"id": "F1"}) if kind in ("obs", "pose") else message.data
+                writer.write(channel.topic, data, message.log_time, message.publish_time)
+    done = cli("verify", str(older))
+    assert done.returncode == 1
+    assert f"nothing to check (no observations with commands in the log; {2 * 3 * TICKS} robot samples" in done.stderr
 
 
 def test_independent_mcap_checker_accepts_our_logs(logs: dict[str, object]) -> None:

@@ -21,6 +21,7 @@ from formation.analysis.report import motion_fields
 from formation.deploy.launch import WORLD_LOSS_GRACE
 from formation.deploy.scenario import bundled
 from formation.protocol.transport import ZenohOptions, free_port, open_session
+from formation.protocol.wire import VERSION, VERSIONS
 from tests.conftest import Cli, Fleet, wait_for_router
 
 pytestmark = pytest.mark.process
@@ -253,7 +254,8 @@ with zenoh.open(cfg) as session:
             continue
         try:
             doc = msgpack.unpackb(sample.payload.to_bytes())
-            kind = doc["type"] if isinstance(doc, dict) and doc.get("version") == 1 else "?"
+            versions_ok = isinstance(doc, dict) and doc.get("version") == VERSIONS.get(doc["type"], VERSION)
+            kind = doc["type"] if versions_ok else "?"
         except Exception:
             kind = "?"
         counts[kind] = counts.get(kind, 0) + 1
@@ -266,7 +268,7 @@ print(json.dumps(counts))
 def test_a_plain_zenoh_subscriber_decodes_every_payload_with_msgpack_alone(fleet: Fleet, tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     script = tmp_path / "plain.py"
-    script.write_text(PLAIN_SUBSCRIBER)
+    script.write_text(f"VERSION, VERSIONS = {VERSION!r}, {VERSIONS!r}\n{PLAIN_SUBSCRIBER}")
     listener = subprocess.Popen(
         [sys.executable, str(script), endpoint, fleet.name], stdout=subprocess.PIPE, text=True, cwd=tmp_path
     )

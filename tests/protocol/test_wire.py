@@ -15,8 +15,12 @@ from formation.protocol.errors import DecodeError
 from formation.protocol.keys import FleetKeys
 from formation.protocol.messages import Broadcast, Command, Event, Observation, Truth
 from formation.protocol.wire import (
-    _checked_broadcast,
-    _plain_broadcast,
+    STATE_FIELDS,
+    STATE_VERSION,
+    VERSION,
+    VERSIONS,
+    _checked_state,
+    _plain_state,
     decode_broadcast,
     decode_command,
     decode_event,
@@ -33,10 +37,12 @@ TRUTH = Truth(
     5, 0.05, ("R", "F1"), ((1.0, 2.0, 0.1), (3.0, 4.0, -0.2)), ((2.5, 0.0), (1.0, -0.5)), ("lead", "vr"), (True, False)
 )
 B = Broadcast("F1", 12, 0.12, 70.5, -10.0, 0.25, 2.5, -0.1, 1, "ll_follower", ("F1", "VRR"))
+REF = Broadcast("R", 11, 0.11, 10.0, 0.0, 0.0, 2.5, 0.0, 0, "lead", (), None, True)
 CODECS = [
     (B, encode_broadcast, decode_broadcast),
+    (replace(B, ref=REF, stuck=True), encode_broadcast, decode_broadcast),
     (Command("F2", 7, 1.5, -0.3, "vr"), encode_command, decode_command),
-    (Observation("F2", 13, 0.13, 50.0, -15.0, 3.0, (B, B)), encode_observation, decode_observation),
+    (Observation("F2", 13, 0.13, 50.0, -15.0, 3.0, (B, replace(B, ref=REF))), encode_observation, decode_observation),
     (Event("mode", 1.5, "F2", "vr -> ll_follower: unsafe with follower F1"), encode_event, decode_event),
     (TRUTH, encode_truth, decode_truth),
 ]
@@ -48,9 +54,41 @@ def test_round_trip(message, encode, decode) -> None:  # type: ignore[no-untyped
     assert decode(encode(message)) == message
 
 
-def test_payloads_are_plain_msgpack_maps() -> None:
-    doc = msgpack.unpackb(encode_broadcast(B))
-    assert doc["version"] == 1 and doc["type"] == "pose" and doc["x"] == 70.5 and doc["leaders"] == ["F1", "VRR"]
+def test_payloads_are_plain_msgpack_maps_and_a_state_is_an_array_of_its_fields_in_order() -> None:
+    doc = msgpack.unpackb(encode_broadcast(replace(B, ref=REF)))
+    assert doc["version"] == STATE_VERSION == VERSIONS["pose"] and doc["type"] == "pose"
+    ref = [getattr(REF, name) for name in STATE_FIELDS]
+    assert doc["state"] == [
+        *(getattr(B, name) for name in STATE_FIELDS[:10]),
+        ["F1", "VRR"],
+        [*ref[:10], [], *ref[11:]],
+        False,
+        False,
+    ]
+    assert msgpack.unpackb(encode_command(Command("F2", 7, 1.5, -0.3, "vr")))["version"] == VERSION
+
+
+def test_an_observation_writes_each_relayed_state_once_and_tells_minus_zero_from_zero() -> None:
+    other = replace(REF, theta=-0.0)  # equal to REF, but not to atan2
+    neighbours = (
+        replace(B, ref=REF),
+        replace(B, id="F3", ref=REF),
+        replace(B, id="F4", ref=other),
+        replace(B, id="F5"),
+    )
+    obs = Observation("F2", 13, 0.13, 50.0, -15.0, 3.0, neighbours)
+    doc = msgpack.unpackb(encode_observation(obs))
+    assert [row[11] for row in doc["neighbours"]] == [0, 0, 1, None] and len(doc["refs"]) == 2
+    back = decode_observation(encode_observation(obs))
+    assert repr(back) == repr(obs) and back.neighbours[0].ref is back.neighbours[1].ref
+    for index in (2, -1, True, 0.0, "0", [0]):
+        doc["neighbours"][0][11] = index
+        with pytest.raises(DecodeError, match=r"neighbours\[0\]\.ref"):
+            decode_observation(msgpack.packb(doc))
+    doc["neighbours"][0][11] = 0
+    doc["refs"][0][11] = 1  # a relayed state relaying another
+    with pytest.raises(DecodeError, match=r"refs\[0\]\.ref"):
+        decode_observation(msgpack.packb(doc))
 
 
 def tamper(**changes: object) -> bytes:
@@ -81,10 +119,11 @@ def test_invalid_fields_are_rejected(changes: dict[str, object]) -> None:
         decode_command(tamper(**changes))
 
 
-def test_huge_arrays_are_rejected() -> None:
+@pytest.mark.parametrize("key", ["neighbours", "refs"])
+def test_huge_arrays_are_rejected(key: str) -> None:
     doc = msgpack.unpackb(encode_observation(Observation("F2", 1, 0.0, 0.0, 0.0, 0.0)))
-    doc["neighbours"] = [0] * 100_000
-    with pytest.raises(DecodeError):
+    doc[key] = [0] * 100_000
+    with pytest.raises(DecodeError, match=key):
         decode_observation(msgpack.packb(doc))
 
 
@@ -122,6 +161,8 @@ values = st.recursive(
                 "v",
                 "mode",
                 "neighbours",
+                "refs",
+                "state",
                 "leaders",
                 "priority",
                 "omega",
@@ -148,7 +189,7 @@ def test_wrong_types_never_escape(doc: dict[str, object]) -> None:
     }
     for decode, kind in kinds.items():
         # With a valid envelope too, so that the field checks themselves are exercised.
-        for candidate in (doc, {**doc, "version": 1, "type": kind}):
+        for candidate in (doc, {**doc, "version": VERSIONS.get(kind, VERSION), "type": kind}):
             try:
                 message = decode(msgpack.packb(candidate, use_bin_type=True))
             except DecodeError:
@@ -161,44 +202,61 @@ EDGE_VALUES = [
     0.0, -0.0, 2.5, 1e9, -1e9, 1e9 + 1e3, math.nan, math.inf, 0, 1, -1, 2**53 - 1, 2**53, 2**64 - 1, True, False,
     None, "", "vr", "lead", "F1", "x" * 256, "x" * 257, b"F1", [], ["F1"], ["x" * 257], [1], ["a"] * 9, {}, {"id": "R"},
 ]  # fmt: skip
-REF = Broadcast("R", 11, 0.11, 10.0, 0.0, 0.0, 2.5, 0.0, 0, "lead", (), None, True)
-FIELDS = [*msgpack.unpackb(encode_broadcast(B)), "ref", "lead", "stuck"]
+REF_SLOT = STATE_FIELDS.index("ref")
 
 
-def _both_checks(doc: dict[str, object], relayed: bool) -> None:
-    doc = msgpack.unpackb(msgpack.packb(doc, use_bin_type=True))  # what a decoder sees: msgpack's own types
-    fast = _plain_broadcast(doc, relayed)
+def _both_checks(row: object, refs: tuple[Broadcast, ...] | None, relayed: bool) -> None:
+    row = msgpack.unpackb(msgpack.packb(row, use_bin_type=True))  # what a decoder sees: msgpack's own types
+    fast = _plain_state(row, refs, relayed)
     try:
-        checked = _checked_broadcast(doc, "", relayed)
+        checked = _checked_state(row, "state.", refs, relayed)
     except DecodeError:
-        assert fast is None, doc  # whatever the field-by-field check refuses, the fast one never accepts
+        assert fast is None, row  # whatever the field-by-field check refuses, the fast one never accepts
         return
-    assert fast is None or repr(fast) == repr(checked), doc  # repr: 1 is not 1.0, nor -0.0 0.0
+    assert fast is None or repr(fast) == repr(checked), row  # repr: 1 is not 1.0, nor -0.0 0.0
 
 
-@pytest.mark.parametrize("field", FIELDS)
-def test_the_fast_broadcast_check_agrees_with_the_field_by_field_one_on_every_edge(field: str) -> None:
+def _forms(with_ref: bool) -> list[tuple[list[object], tuple[Broadcast, ...] | None]]:
+    """A state array as a pose message holds it (its ref nested) and as an observation does (an index into refs)."""
+    b = replace(B, ref=REF if with_ref else None)
+    pose = msgpack.unpackb(encode_broadcast(b))["state"]
+    seen = msgpack.unpackb(encode_observation(Observation("F2", 13, 0.13, 0.0, 0.0, 0.0, (b,))))["neighbours"][0]
+    return [(pose, None), (seen, (REF,))]
+
+
+@pytest.mark.parametrize("position", range(len(STATE_FIELDS)))
+def test_the_fast_state_check_agrees_with_the_field_by_field_one_on_every_edge(position: int) -> None:
     for value in EDGE_VALUES:
         for relayed, with_ref in ((False, False), (False, True), (True, False), (True, True)):
-            doc = msgpack.unpackb(encode_broadcast(replace(B, ref=REF if with_ref else None)))
-            _both_checks({**doc, field: value}, relayed)
-            if with_ref:
-                _both_checks({**doc, "ref": {**doc["ref"], field: value}}, relayed)
-            doc.pop(field, None)
-            _both_checks(doc, relayed)
+            for row, refs in _forms(with_ref):
+                _both_checks([*row[:position], value, *row[position + 1 :]], refs, relayed)
+                nested = row[REF_SLOT]
+                if isinstance(nested, list):
+                    inner = [*nested[:position], value, *nested[position + 1 :]]
+                    _both_checks([*row[:REF_SLOT], inner, *row[REF_SLOT + 1 :]], refs, relayed)
+                _both_checks([*row[:position], *row[position + 1 :]], refs, relayed)  # one field short
+                _both_checks([*row[: position + 1], value, *row[position + 1 :]], refs, relayed)  # one too many
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.dictionaries(st.sampled_from(FIELDS), st.sampled_from(EDGE_VALUES) | values, max_size=4), st.booleans())
-def test_the_fast_broadcast_check_agrees_with_the_field_by_field_one_on_anything(
-    changes: dict[str, object], relayed: bool
+@given(
+    st.dictionaries(st.integers(0, len(STATE_FIELDS) - 1), st.sampled_from(EDGE_VALUES) | values, max_size=4),
+    st.booleans(),
+    st.booleans(),
+)
+def test_the_fast_state_check_agrees_with_the_field_by_field_one_on_anything(
+    changes: dict[int, object], relayed: bool, observed: bool
 ) -> None:
-    _both_checks({**msgpack.unpackb(encode_broadcast(replace(B, ref=REF))), **changes}, relayed)
+    row, refs = _forms(True)[observed]
+    _both_checks([changes.get(i, value) for i, value in enumerate(row)], refs, relayed)
 
 
 def test_what_the_encoder_writes_takes_the_fast_check() -> None:
     for b in (B, replace(B, ref=REF, stuck=True), REF):
-        assert _plain_broadcast(msgpack.unpackb(encode_broadcast(b)), False) == b
+        assert _plain_state(msgpack.unpackb(encode_broadcast(b))["state"], None, False) == b
+        obs = msgpack.unpackb(encode_observation(Observation("F2", 13, 0.13, 0.0, 0.0, 0.0, (b,))))
+        refs = tuple(_plain_state(row, (), True) for row in obs["refs"])
+        assert None not in refs and _plain_state(obs["neighbours"][0], refs, False) == b  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(

@@ -1,6 +1,6 @@
 """A whole fleet as OS processes: `formation run` of a scenario, its rate, and each process's peak memory.
 
-    python bench/processes.py [SCENARIO] [--clock lockstep|realtime] [--duration S] [--set KEY=VALUE ...]
+    python bench/processes.py [SCENARIO] [--clock lockstep|realtime] [--duration S] [--set KEY=VALUE ...] [--engine E]
 
 Runs `formation run` (one process per robot, a world, a recorder and a router) and, while it runs, reads every one
 of its processes' peak resident set size (VmHWM in /proc/<pid>/status, the kernel's own high-water mark).
@@ -93,6 +93,7 @@ def main() -> int:
     parser.add_argument("--clock", default="lockstep", choices=("lockstep", "realtime"))
     parser.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     parser.add_argument("--set", action="append", default=[], help="scenario override")
+    parser.add_argument("--engine", choices=("python", "compiled"), default="python", help="formation run --engine")
     parser.add_argument(
         "--bare", action="store_true",
         help="realtime: also run the bare paced Zenoh loop (bench/runtime.py) with the same processes, dt, ticks "
@@ -111,7 +112,7 @@ def main() -> int:
         started = time.perf_counter()
         done = subprocess.run(
             [sys.executable, "-m", "formation.deploy.cli", "run", args.scenario, "--clock", args.clock, "--json",
-             "--quiet", "--out", f"{tmp}/run.mcap", "--fleet", fleet, *sets],
+             "--quiet", "--out", f"{tmp}/run.mcap", "--fleet", fleet, "--engine", args.engine, *sets],
             capture_output=True, text=True,
         )  # fmt: skip
         total = time.perf_counter() - started

@@ -1,6 +1,6 @@
 """Lockstep ticks/s of `formation run` at n = 3, 10 and 30 robots, against the transport's ceiling.
 
-    python bench/runtime.py [--robots 3 10 30] [--ticks 3000] [--repeat 3]
+    python bench/runtime.py [--robots 3 10 30] [--ticks 3000] [--repeat 3] [--engine python|compiled]
 
 n = 3 is the bundled column; n = 10 and 30 are wedges written by `formation scenario` (seed 1). The ceiling
 is a bare Zenoh lockstep loop measured in the same run with the same processes and the same message
@@ -292,7 +292,7 @@ def log_sizes(log: Path) -> Sizes:
     return Sizes(*(round(statistics.fmean(seen[k])) for k in ("obs", "pose", "cmd", "truth")))
 
 
-def runtime(path: Path, ticks: int) -> tuple[float, float, Sizes]:
+def runtime(path: Path, ticks: int, engine: str = "python") -> tuple[float, float, Sizes]:
     """(ticks/s of the world's loop, end-to-end seconds, message sizes) of `formation run` in lockstep."""
     from formation.deploy.scenario import load_scenario
 
@@ -302,7 +302,7 @@ def runtime(path: Path, ticks: int) -> tuple[float, float, Sizes]:
         done = subprocess.run(
             [
                 sys.executable, "-m", "formation.deploy.cli", "run", str(path), "--json", "--quiet",
-                "--out", f"{tmp}/run.mcap", "--set", f"run.duration={duration!r}",
+                "--out", f"{tmp}/run.mcap", "--set", f"run.duration={duration!r}", "--engine", engine,
             ],
             check=True, capture_output=True, text=True,
         )  # fmt: skip
@@ -317,6 +317,7 @@ def main() -> int:
     parser.add_argument("--robots", type=int, nargs="+", default=[3, 10, 30])
     parser.add_argument("--ticks", type=int, default=3000, help="lockstep ticks per run")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--engine", choices=("python", "compiled"), default="python", help="formation run --engine")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -324,7 +325,7 @@ def main() -> int:
             path = scenario_file(n, tmp)
             rates, ceilings = [], []
             for _ in range(args.repeat):
-                rate, total, sizes = runtime(path, args.ticks)
+                rate, total, sizes = runtime(path, args.ticks, args.engine)
                 rates.append(rate)
                 ceilings.append(hub(n, args.ticks, sizes))
                 print(
@@ -333,7 +334,7 @@ def main() -> int:
                     flush=True,
                 )
             rows.append((n, max(rates), max(ceilings)))
-    print(f"lockstep, best of {args.repeat}, {args.ticks} ticks (target: ratio >= 0.8 at each n)")
+    print(f"lockstep, {args.engine} engine, best of {args.repeat}, {args.ticks} ticks (target: ratio >= 0.8 at each n)")
     print("    n   formation run   bare Zenoh loop   ratio")
     for n, best, ceiling in rows:
         print(f"  {n:3d}   {best:9.0f}/s   {ceiling:11.0f}/s     {best / ceiling:.2f}")

@@ -162,6 +162,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_log_path()
     netns = _namespaces(args, scenario)
     _check_profile(args, scenario.ids)
+    compiled = None
+    if args.engine == "compiled":
+        from formation.deploy.compiled import build
+
+        compiled = build(quiet=False)
     launch = Launch(
         scenario,
         path,
@@ -177,6 +182,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         certs=args.certs,
         connect=tuple(args.connect or ()),
         netns=netns,
+        build=compiled,
     )
     code, doc = run_launch(launch, window)
     if doc is not None:
@@ -229,11 +235,19 @@ def _check_profile(args: argparse.Namespace, robots: Sequence[str]) -> None:
         load_identity(args.certs, name)
 
 
+def _require_engine(args: argparse.Namespace, who: str) -> None:
+    if args.engine is not None:
+        from formation.deploy.compiled import require_engine
+
+        require_engine(args.engine, who, "formation run --engine starts the world and every robot on the same one")
+
+
 def _cmd_agent(args: argparse.Namespace) -> int:
     from formation.agents.node import AgentOptions, run_agent
     from formation.deploy.scenario import load_scenario
     from formation.protocol.transport import ZenohOptions
 
+    _require_engine(args, f"robot {args.id}")
     scenario = load_scenario(args.scenario, args.set or (), args.controller)
     options = AgentOptions(
         ZenohOptions.from_args(args, args.id), tuple(args.await_service or ()), args.start_timeout, args.world_timeout
@@ -247,6 +261,7 @@ def _cmd_world(args: argparse.Namespace) -> int:
     from formation.world.faults import refuse_process_faults
     from formation.world.node import WorldOptions, run_world
 
+    _require_engine(args, "the world")
     scenario = load_scenario(args.scenario, args.set or (), None, args.fault or ())
     # Process faults of the scenario file are the launcher's; given here by flag they could do nothing.
     refuse_process_faults(scenario.faults[len(scenario.faults) - len(args.fault or ()) :], "world")
@@ -621,6 +636,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--netns", action="store_true", help="every process in its own network namespace, linked by veths (root)"
     )
+    run.add_argument(
+        "--engine", choices=ENGINES, default="python",
+        help="compiled: the world and the robots run the same core compiled by mypyc, built once into the cache",
+    )  # fmt: skip
     run.set_defaults(handler=_cmd_run, interruptible=False)
 
     from formation.deploy.generate import SHAPES
@@ -722,6 +741,7 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--id", required=True, help="the robot's id in the scenario")
     agent.add_argument("--scenario", required=True, help="scenario TOML file")
     agent.add_argument("--world-timeout", type=float, default=3.0, help="seconds without observations before v = 0")
+    agent.add_argument("--engine", choices=ENGINES, help="refuse to start unless running this engine")
     agent.set_defaults(handler=_cmd_agent, interruptible=False)
 
     world = command("world", "run the world: physics, channel model, ground truth", "edits", "faults", "clock",
@@ -730,6 +750,7 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument(
         "--command-timeout", type=float, default=2.0, help="seconds without a command before a robot is failed"
     )
+    world.add_argument("--engine", choices=ENGINES, help="refuse to start unless running this engine")
     world.set_defaults(handler=_cmd_world, interruptible=False)
 
     rec = command("record", "record every sample of the fleet to MCAP", "edits", "controller", "faults", "zenoh")

@@ -168,3 +168,24 @@ def engine() -> str:
     """Which engine this process is running: "compiled" when the agent step was imported from a mypyc build."""
     module = importlib.import_module("formation.agents.agent")
     return "python" if str(module.__file__).endswith(".py") else "compiled"
+
+
+def require_engine(wanted: str, who: str, hint: str) -> None:
+    """A process given an engine must be running it: a mismatch is an error, never a silent fallback."""
+    running = engine()
+    if running != wanted:
+        raise CompileError(f"{who} runs the {running} engine, not the {wanted} one it was given ({hint})")
+
+
+BOOTSTRAP = (
+    "import runpy, sys; sys.path.insert(0, sys.argv.pop(1)); "
+    "runpy.run_module(sys.argv.pop(1), run_name='__main__', alter_sys=True)"
+)
+"""`-c BOOTSTRAP BUILD MODULE ARGS...` runs MODULE with BUILD first on sys.path, even under -E (no PYTHONPATH)."""
+
+
+def child_command(build: Path | None, module: str = "formation.deploy.cli") -> tuple[str, ...]:
+    """How a launcher starts a child: `python -E -P` (no PYTHONPATH, no current directory on sys.path) running
+    `module` from the installed package, or with the compiled `build` first on its path."""
+    isolated = (sys.executable, "-E", "-P")
+    return (*isolated, "-m", module) if build is None else (*isolated, "-c", BOOTSTRAP, str(build), module)

@@ -1,6 +1,7 @@
 """`formation run`: the recorder, the world and one process per robot, launched and shut down together.
 
-Children are started with subprocess (Zenoh is not fork-safe) as `python -E -P -m formation.deploy.cli`,
+Children are started with subprocess (Zenoh is not fork-safe) as `python -E -P -m formation.deploy.cli`
+(with `--engine compiled`, the same under -E with the compiled build first on sys.path: deploy/compiled.py),
 so that neither the current directory nor PYTHON* variables can replace a project module, each in its own
 session so that a terminal's Ctrl-C reaches only the launcher, which then stops them in order: robots and
 world first, the recorder last so that it records until the end and finishes its file. Each child also
@@ -25,6 +26,7 @@ from typing import Any
 from formation.analysis.log import NotALogError, read_run, segment_path
 from formation.analysis.metrics import reference_of
 from formation.analysis.report import summary_from_log
+from formation.deploy.compiled import child_command
 from formation.deploy.netns import Namespaces
 from formation.deploy.record import END_LIMIT
 from formation.deploy.scenario import Scenario
@@ -38,8 +40,6 @@ END_WAIT = 5.0
 """Seconds the children get, after the world finished its run, to exit by themselves."""
 TERM_WAIT = 3.0
 """Seconds a child gets to exit after SIGTERM, before SIGKILL."""
-CHILD = (sys.executable, "-E", "-P", "-m", "formation.deploy.cli")
-"""How every child is started: no PYTHONPATH, no current directory on sys.path."""
 
 
 def default_log_path() -> Path:
@@ -64,6 +64,8 @@ class Launch:
     """Routers to use instead of starting one (hosts and secure profiles); clients fail over between them."""
     netns: Namespaces | None = None
     """With --netns, every process in a network namespace of its own (deploy/netns.py)."""
+    build: Path | None = None
+    """With --engine compiled, the compiled build (deploy/compiled.py) every child runs on."""
     children: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     injected: set[subprocess.Popen[bytes]] = field(default_factory=set)
     """Processes the fault plan killed: their exit is not a failure of the run."""
@@ -92,8 +94,9 @@ class Launch:
         prefix = self.netns.prefix(name) if self.netns is not None else []
         # A child's stdout (zenoh's own log lines among them) goes to stderr: stdout is the launcher's summary.
         self.children[name] = subprocess.Popen(
-            [*prefix, *CHILD, *argv], stdin=subprocess.DEVNULL, stdout=sys.stderr, start_new_session=True, env=env
-        )
+            [*prefix, *child_command(self.build), *argv],
+            stdin=subprocess.DEVNULL, stdout=sys.stderr, start_new_session=True, env=env,
+        )  # fmt: skip
 
     @property
     def zenoh(self) -> ZenohOptions:
@@ -122,7 +125,7 @@ class Launch:
             self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet, *self._profile])
         self._spawn_recorder(self.out)
         channel = [spec for spec, f in zip(self.fault_specs, self._fault_plan(), strict=True) if f.is_channel]
-        world = ["world", "--clock", self.clock, *self._client, "--await", "recorder"]
+        world = ["world", "--clock", self.clock, *self._client, "--await", "recorder", *self._engine]
         self._spawn("world", [*world, *self._scenario_args(controller=False, faults=channel)])
         for rid in self.scenario.ids:
             self._spawn_agent(rid)
@@ -138,12 +141,17 @@ class Launch:
         connect = [a for e in (self.connect or (self.endpoint,)) for a in ("--connect", e)]
         return ["--mode", "client", *connect, *self._profile]
 
+    @property
+    def _engine(self) -> list[str]:
+        """What the world and the robots must be running: they refuse to start on another engine."""
+        return ["--engine", "python" if self.build is None else "compiled"]
+
     def _spawn_recorder(self, out: Path) -> None:
         recorder = ["record", "--out", str(out), "--clock", self.clock, *self._client]
         self._spawn("recorder", [*recorder, *self._scenario_args(controller=True, faults=self.fault_specs)])
 
     def _spawn_agent(self, rid: str) -> None:
-        agent = ["agent", "--id", rid, *self._client, "--await", "recorder"]
+        agent = ["agent", "--id", rid, *self._client, "--await", "recorder", *self._engine]
         self._spawn(rid, [*agent, *self._scenario_args(controller=True, faults=())])
 
     def failed_children(self) -> list[str]:

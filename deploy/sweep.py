@@ -88,17 +88,13 @@ class Job:
 
 def trial(job: Job) -> tuple[bool, bool, float]:
     """Run one trial: (contact-free, converged, minimum separation)."""
-    from formation.deploy.compiled import CompileError, engine
+    from formation.deploy.compiled import require_engine
     from formation.deploy.generate import random_starts
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
 
-    running = engine()
-    if running != job.engine:
-        raise CompileError(
-            f"a sweep worker runs the {running} engine, not the {job.engine} one it was given (a compiled build on "
-            "PYTHONPATH? give the same --engine, or unset PYTHONPATH)"
-        )
+    hint = "a compiled build on PYTHONPATH? give the same --engine, or unset PYTHONPATH"
+    require_engine(job.engine, "a sweep worker", hint)
 
     base = scenario_from_text(job.text, job.source, Path(job.source).stem, job.overrides)
     starts = random_starts(base, job.seed, job.trial)

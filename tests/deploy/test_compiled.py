@@ -14,13 +14,21 @@ import pytest
 from formation.deploy.compiled import CORE, CompileError, build_key, engine
 from formation.deploy.scenario import bundled
 from formation.deploy.sweep import Job, trial
-from tests.conftest import Cli
+from tests.conftest import Cli, Fleet
 
 
 def _without_wall_time(text: str) -> dict[str, Any]:
     doc: dict[str, Any] = json.loads(text)
     doc.pop("wall_time")
     return doc
+
+
+@pytest.mark.process
+def test_a_robot_or_world_given_another_engine_than_it_runs_refuses_to_start(cli: Cli) -> None:
+    column = str(bundled("column"))
+    for argv in (["agent", "--id", "F1"], ["world"]):
+        done = cli(*argv, "--scenario", column, "--engine", "compiled", "--connect", "tcp/127.0.0.1:1")
+        assert done.returncode == 1 and "runs the python engine, not the compiled one" in done.stderr, done.stderr
 
 
 def test_a_worker_on_the_wrong_engine_refuses_the_job() -> None:
@@ -43,7 +51,7 @@ def test_the_build_key_follows_every_source_byte_and_the_c_flags(monkeypatch: py
 
 
 @pytest.mark.process
-def test_compiled_simulate_and_sweep_give_the_interpreted_numbers(cli: Cli, tmp_path: Path) -> None:
+def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, fleet: Fleet, tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["FORMATION_CACHE"] = str(tmp_path / "cache")
     built = cli("compile", env=env, timeout=900)
@@ -71,6 +79,16 @@ def test_compiled_simulate_and_sweep_give_the_interpreted_numbers(cli: Cli, tmp_
     assert python_doc.returncode == 0 and compiled_doc.returncode == 0, python_doc.stderr + compiled_doc.stderr
     assert "building" not in compiled_doc.stderr
     assert _without_wall_time(compiled_doc.stdout) == _without_wall_time(python_doc.stdout)
+
+    # The world and every robot as processes on the build (each refuses to start on another engine).
+    run = fleet.cli(
+        "run", "column", "--set", "run.duration=20", "--json", "--quiet", "--engine", "compiled",
+        "--out", str(tmp_path / "run.mcap"), "--fleet", fleet.name, env=env,
+    )  # fmt: skip
+    out, err = run.communicate(timeout=300)
+    assert run.returncode == 0 and "building" not in err, err
+    alone = _without_wall_time(cli("simulate", "column", "--set", "run.duration=20", "--json", env=env).stdout)
+    assert {k: v for k, v in _without_wall_time(out).items() if k in alone} == alone
 
 
 @pytest.mark.process

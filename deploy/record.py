@@ -3,7 +3,9 @@
 One channel per key, msgpack encoding; log_time is the wall time of receipt, publish_time the simulated
 time carried in the sample's attachment (the receipt time for samples without one). The scenario text
 is attached and the roster of processes (pid, host) becomes metadata. The file is flushed every
-FLUSH_INTERVAL seconds, so a killed recorder loses at most that much; a stopped one finishes its file.
+FLUSH_INTERVAL seconds, and the recorder tells the world how far it has written (in lockstep the world stays
+within world.node.RECORDER_LAG ticks of it), so a killed recorder loses at most that much; a stopped one
+finishes its file.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from formation.analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTA
 from formation.protocol.body import Body
 from formation.protocol.stop import STOP
 from formation.protocol.transport import (
+    BLOCKING,
     DEFAULT_ENDPOINT,
     LOOPBACK_ANY_PORT,
     ProcessInfo,
@@ -29,7 +32,7 @@ from formation.protocol.transport import (
     open_session,
     serve_info,
 )
-from formation.protocol.wire import decode_stamp
+from formation.protocol.wire import decode_stamp, encode_map
 
 IDLE_SLEEP = 0.001
 BURST = 256
@@ -40,6 +43,26 @@ END_GRACE = 1.0
 """After the world's end event, the recorder stops once nothing has arrived for this many seconds (samples
 still in flight: the robots' last ones), or after END_LIMIT seconds at most."""
 END_LIMIT = 10.0
+PROGRESS_PERIOD = 0.01
+"""Seconds between two progress reports at most (the world allows RECORDER_LAG ticks: 1 280 ticks/s at this)."""
+PROGRESS = encode_map("recorded", {})
+"""The progress report's payload; its attachment is the stamp of the newest ground truth written."""
+
+
+@dataclass
+class _Progress:
+    """How far the log has got, said to the world at most every PROGRESS_PERIOD."""
+
+    publisher: Any
+    stamp: bytes | None = None
+    """The attachment (simulated time) of the newest ground truth written."""
+    said: bytes | None = None
+    said_at: float = 0.0
+
+    def report(self, now: float) -> None:
+        if self.stamp != self.said and now - self.said_at >= PROGRESS_PERIOD:
+            self.publisher.put(PROGRESS, attachment=self.stamp)
+            self.said, self.said_at = self.stamp, now
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,8 +96,11 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
             sub = session.declare_subscriber(keys.everything, zenoh.handlers.FifoChannel(FIFO))
             info = serve_info(session, keys, ProcessInfo.here("recorder", "recorder"))
             token = session.liveliness().declare_token(keys.service("recorder"))
+            # For the world, not for this log (the recorder hears everything else it puts).
+            to_others = zenoh.Locality.REMOTE
+            progress = _Progress(session.declare_publisher(keys.recorded, allowed_destination=to_others, **BLOCKING))
             ending_at = last_heard = None
-            roster_key = keys.roster
+            roster_key, truth_key = keys.roster, keys.truth
             while not STOP:
                 # Drain a burst with no per-sample bookkeeping beyond the write; flush, clock and stop checks
                 # once per burst (a burst is bounded, so a stop request waits for at most BURST writes).
@@ -82,15 +108,18 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
                 while wrote < BURST and (sample := sub.try_recv()) is not None:
                     key = _write(writer, sample, tap)
                     wrote += 1
-                    if key == roster_key:
+                    if key == truth_key:
+                        progress.stamp = sample.attachment.to_bytes() if sample.attachment is not None else None
+                    elif key == roster_key:
                         roster = _roster(sample.payload.to_bytes()) or roster
                     elif key == end_key and ending_at is None:
                         ending_at = time.monotonic() + END_LIMIT
                 writer.maybe_flush()
-                if wrote:
-                    last_heard = time.monotonic()
-                    continue
                 now = time.monotonic()
+                progress.report(now)
+                if wrote:
+                    last_heard = now
+                    continue
                 if ending_at is not None and (now > ending_at or now - (last_heard or now) > END_GRACE):
                     break
                 time.sleep(IDLE_SLEEP)

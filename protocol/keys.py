@@ -74,6 +74,11 @@ class FleetKeys:
         """World -> robot: the run is over."""
         return f"{self.prefix}/world/{rid}/end"
 
+    @property
+    def recorded(self) -> str:
+        """Recorder -> world: how far the log has got (the stamp of the newest ground truth written)."""
+        return f"{self.prefix}/record/progress"
+
     def service(self, name: str) -> str:
         """Liveliness of a non-robot process (world, recorder)."""
         return f"{self.prefix}/service/{name}"

@@ -111,8 +111,9 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
     - robot ID: put on robot/ID/** and event/*/ID; subscribe to world/ID/** only; its liveliness token
       alive/ID; answers queries on info/ID. It may learn which keys others subscribe to (no data), which a
       declared publisher needs in order to send at all.
-    - world: put on world/** and event/**; subscribe to robot/**; presence of everyone.
-    - recorder: subscribe to everything, put nothing but its presence.
+    - world: put on world/** and event/**; subscribe to robot/** and to the recorder's progress; presence of
+      everyone.
+    - recorder: subscribe to everything, put nothing but its presence and its progress.
     - launcher: reads the ground truth, puts its fault events (event/**).
     """
     keys = FleetKeys(fleet)
@@ -155,8 +156,8 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
         ["world"],
         [
             _rule("world_put", "ingress", data, [f"{p}/world/**", f"{p}/event/**"]),
-            _rule("world_subscribe", "ingress", declare, [f"{p}/robot/**"]),
-            _rule("world_receive", "egress", data, [f"{p}/robot/**"]),
+            _rule("world_subscribe", "ingress", declare, [f"{p}/robot/**", keys.recorded]),
+            _rule("world_receive", "egress", data, [f"{p}/robot/**", keys.recorded]),
             _rule("world_token", "ingress", ["liveliness_token"], [keys.service("world")]),
             _rule("world_info", "ingress", ["declare_queryable", "reply"], [keys.info("world")]),
             _rule("world_ask", "ingress", ["query"], [f"{p}/info/**"]),
@@ -170,6 +171,7 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
         [
             _rule("recorder_subscribe", "ingress", declare, [f"{p}/**"]),
             _rule("recorder_receive", "egress", data, [f"{p}/**"]),
+            _rule("recorder_put", "ingress", data, [keys.recorded]),
             _rule("recorder_token", "ingress", ["liveliness_token"], [keys.service("recorder")]),
             _rule("recorder_info", "ingress", ["declare_queryable", "reply"], [keys.info("recorder")]),
             *common("recorder"),

@@ -41,6 +41,7 @@ from formation.protocol.transport import (
 from formation.protocol.wire import (
     decode_broadcast,
     decode_command,
+    decode_stamp,
     encode_event,
     encode_map,
     encode_observation,
@@ -55,6 +56,9 @@ WAKE_PERIOD = 0.1
 """Seconds between the watcher's wake-ups of an idle world, to check for overdue commands."""
 STALL = 0.5
 """A gap this long between two turns of the watcher means the world process itself was stopped."""
+RECORDER_LAG = 128
+"""Lockstep: ticks the world may run ahead of the newest ground truth the recorder has written, so that a
+killed recorder loses at most these and its flush interval (its queue, unbounded by this, held 1 200 ticks)."""
 LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
 TICK = b"tick"
@@ -303,7 +307,7 @@ class _Watcher(threading.Thread):
     In realtime it sleeps to the pacer's next deadline and wakes the world once for it.
     """
 
-    def __init__(self, session: Any, keys: FleetKeys, pacer: Pacer | None) -> None:
+    def __init__(self, session: Any, keys: FleetKeys, pacer: Pacer | None, dt: float) -> None:
         super().__init__(name="world-watcher", daemon=True)
         self.pacer = pacer
         self.alive = session.liveliness().declare_subscriber(
@@ -316,6 +320,12 @@ class _Watcher(threading.Thread):
             keys.service("recorder"), history=True, handler=zenoh.handlers.FifoChannel(64)
         )
         self.recorder_up = True
+        self.progress = session.declare_subscriber(keys.recorded, zenoh.handlers.FifoChannel(64))
+        self.recorded_tick = -1
+        """The newest tick whose ground truth the recorder says it has written (-1: none yet)."""
+        self.dt_ns = dt * 1e9
+        self.held = False
+        """The world is waiting for the recorder to catch up: wake it when the recorder says it has."""
         self.stopping = threading.Event()
         self.last_wake = 0.0
         self.lost: list[str] = []
@@ -337,6 +347,11 @@ class _Watcher(threading.Thread):
             while (sample := self.recorder.try_recv()) is not None:
                 self.recorder_up = sample.kind == zenoh.SampleKind.PUT
                 woke = True
+            while (sample := self.progress.try_recv()) is not None:
+                stamp = decode_stamp(None if sample.attachment is None else sample.attachment.to_bytes())
+                if stamp is not None:
+                    self.recorded_tick = round(stamp / self.dt_ns)
+                    woke = woke or self.held  # set before `held` is read: a world that holds is always woken
             if time.perf_counter() - self.last_wake > WAKE_PERIOD:
                 woke = True
             wait = 0.005
@@ -354,12 +369,22 @@ class _Watcher(threading.Thread):
             if wait > 0:
                 time.sleep(wait)
 
+    def recorder_ready(self, tick: int) -> bool:
+        """Lockstep: whether the recorder is there and at most RECORDER_LAG ticks behind `tick`; if not, the
+        watcher wakes the world when that changes."""
+        self.held = True  # before the check: progress that arrives after it then wakes the world
+        ready = self.recorder_up and tick - self.recorded_tick <= RECORDER_LAG
+        if ready:
+            self.held = False
+        return ready
+
     def close(self) -> None:
         self.stopping.set()
         if self.is_alive():
             self.join(2.0)
         self.alive.undeclare()
         self.recorder.undeclare()
+        self.progress.undeclare()
         self.wake.undeclare()
 
 
@@ -373,7 +398,7 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
         world = World(config, session, keys, options.clock, options.command_timeout)
         if options.clock == "realtime":
             world.pacer = Pacer(config.params.dt, math.inf)
-        watcher = _Watcher(session, keys, world.pacer)
+        watcher = _Watcher(session, keys, world.pacer, config.params.dt)
         try:
             wanted = {keys.alive(rid) for rid in ids} | {keys.service(s) for s in options.await_services}
             await_tokens(session, wanted, options.start_timeout, "world")
@@ -418,8 +443,8 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, r
                 _advance(world, ticks, late, pacer.due - pacer.period)  # the slot's start (an overrun's: now)
         else:
             world.accept(key, sample.payload.to_bytes())
-        # Lockstep also waits for the recorder, when there is one, so that its restart loses nothing.
-        if lockstep and world.ready() and (watcher.recorder_up or not recorded):
+        # Lockstep also waits for the recorder, when there is one, to be there and to keep up: its loss is bounded.
+        if lockstep and world.ready() and (not recorded or watcher.recorder_ready(world.tick)):
             _advance(world, ticks, False)
     world.stats.wall_time = time.perf_counter() - started
     world.stats.overruns = pacer.overruns if pacer is not None else 0

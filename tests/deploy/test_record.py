@@ -2,20 +2,26 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
 from pathlib import Path
 
 import pytest
+import zenoh
 from mcap.exceptions import McapError
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
 from formation.analysis.log import FLUSH_INTERVAL, read_run
 from formation.deploy.scenario import bundled
+from formation.protocol.keys import FleetKeys
+from formation.protocol.transport import ZenohOptions, free_port, open_session
+from formation.protocol.wire import decode_truth
+from formation.world.node import RECORDER_LAG
 from tests.conftest import Fleet
-from tests.deploy.test_launch import wait_for_truth
+from tests.deploy.test_launch import role_pids, wait_for_truth
 
 
 def last_log_time(path: Path) -> int:
@@ -49,3 +55,40 @@ def test_kill_9_of_the_recorder_loses_at_most_one_flush_interval(fleet: Fleet, t
     assert 0.0 <= lost <= FLUSH_INTERVAL + 0.5, f"{lost:.3f} s of samples lost"
     log = read_run(log_path)
     assert not log.complete and len(log.truths) >= 200
+
+
+@pytest.mark.process
+def test_a_stalled_recorder_holds_the_lockstep_world_within_the_recorder_lag(fleet: Fleet, tmp_path: Path) -> None:
+    """SIGSTOP the recorder mid-run: the world stops within RECORDER_LAG ticks of the recorder's last report (not
+    when the recorder's queue, 1 200 ticks of the column, fills), and goes on when the recorder does."""
+    log_path, endpoint = tmp_path / "run.mcap", f"tcp/127.0.0.1:{free_port()}"
+    run = fleet.cli(
+        "run", str(bundled("column")), "--quiet", "--set", "run.duration=60", "--json", "--listen", endpoint,
+        "--out", str(log_path), "--fleet", fleet.name,
+    )  # fmt: skip
+    keys = FleetKeys(fleet.name)
+    with open_session(ZenohOptions("client", (endpoint,), fleet=fleet.name).config()) as session:
+        truths = session.declare_subscriber(keys.truth, zenoh.handlers.FifoChannel(1 << 16))
+
+        def newest(wait: float) -> int:
+            """The newest tick of ground truth heard within `wait` seconds."""
+            tick, until = -1, time.monotonic() + wait
+            while time.monotonic() < until:
+                while (sample := truths.try_recv()) is not None:
+                    tick = max(tick, decode_truth(sample.payload.to_bytes()).tick)
+                time.sleep(0.01)
+            return tick
+
+        wait_for_truth(log_path, 100)
+        (recorder,) = role_pids(fleet, "record")
+        os.kill(recorder, signal.SIGSTOP)
+        try:
+            stopped_at = newest(0.05)
+            held_at = newest(3.0)
+            assert held_at - stopped_at <= 2 * RECORDER_LAG + 50, (stopped_at, held_at)
+            assert newest(1.0) in (-1, held_at)  # held: nothing new for a second
+        finally:
+            os.kill(recorder, signal.SIGCONT)
+        out, err = run.communicate(timeout=300)
+    assert run.returncode == 0, err
+    assert json.loads(out)["ticks"] == 6000 and len(read_run(log_path).truths) == 6000

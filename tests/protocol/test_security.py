@@ -118,3 +118,9 @@ def test_a_robot_speaks_only_for_itself_and_only_the_world_speaks_for_the_world(
     assert not _allowed(rules, "world", "ingress", "declare_subscriber", keys.everything)
     assert not _allowed(rules, "launcher", "ingress", "declare_subscriber", keys.everything)
     assert not _allowed(rules, "stranger", "ingress", "put", keys.cmd("F1"))
+    # Only the recorder says how far the log has got, and only the world (and the recorder) hears it.
+    assert _allowed(rules, "recorder", "ingress", "put", keys.recorded)
+    assert _allowed(rules, "world", "ingress", "declare_subscriber", keys.recorded)
+    assert _allowed(rules, "world", "egress", "put", keys.recorded)
+    for who in (*ROBOTS, "world", "launcher"):
+        assert not _allowed(rules, who, "ingress", "put", keys.recorded)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,7 +24,9 @@ SCENE_PERIOD = 0.1
 robots; a larger fleet updates proportionally less often (1 Hz at 100 robots), to keep the JSON affordable."""
 SCENE_ROBOTS = 10
 TRAIL_POINTS = 100
-"""Points of each robot's trail, one per scene update: the last TRAIL_POINTS * SCENE_PERIOD seconds (10 s)."""
+"""Segments of each robot's trail, one per scene update: the last TRAIL_POINTS * SCENE_PERIOD seconds (10 s).
+Each update sends only its new segment, an entity the viewer drops when its lifetime is over: sending the
+whole trail every time made the recorder spend a fifth of its time encoding JSON."""
 
 MODE_COLOURS: dict[str, tuple[float, float, float]] = {
     "vr": (0.20, 0.45, 0.85),
@@ -150,12 +151,13 @@ def _colour(rgb: tuple[float, float, float], a: float = 1.0) -> dict[str, float]
     return {"r": rgb[0], "g": rgb[1], "b": rgb[2], "a": a}
 
 
-def _entity(t: float, eid: str, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+def _entity(t: float, eid: str, lifetime: float = 0.0, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+    """An entity; a lifetime of 0 keeps it until an entity of the same id replaces it."""
     doc: dict[str, Any] = {
         "timestamp": _time(t),
         "frame_id": "world",
         "id": eid,
-        "lifetime": {"sec": 0, "nsec": 0},
+        "lifetime": _time(lifetime),
         "frame_locked": False,
         "metadata": [],
     }
@@ -167,20 +169,21 @@ def _entity(t: float, eid: str, **primitives: list[dict[str, Any]]) -> dict[str,
 @dataclass
 class SceneBuilder:
     """Turns ground truth into scene updates: bodies (radius D), safety circles (D + d), heading arrows,
-    trails and labels with id and mode. Keeps the trails between updates."""
+    trails and labels with id and mode. Keeps each robot's last trail point between updates."""
 
     body: Body
     period: float = SCENE_PERIOD
-    trails: dict[str, deque[tuple[float, float]]] = field(default_factory=dict)
+    last: dict[str, tuple[float, float]] = field(default_factory=dict)
+    updates: int = 0
     next_time: float = 0.0
 
     def update(self, truth: Truth) -> bytes | None:
         """The JSON scene update for this tick, or None between updates."""
         if truth.t + 1e-9 < self.next_time:
             return None
-        for rid, (x, y, _) in zip(truth.ids, truth.poses, strict=True):
-            self.trails.setdefault(rid, deque(maxlen=TRAIL_POINTS)).append((x, y))
-        self.next_time = truth.t + self.period * max(1.0, len(truth.ids) / SCENE_ROBOTS)
+        period = self.period * max(1.0, len(truth.ids) / SCENE_ROBOTS)
+        self.next_time = truth.t + period
+        self.updates += 1
         t = truth.t
         entities = []
         for rid, (x, y, th), mode, live in zip(truth.ids, truth.poses, truth.modes, truth.live, strict=True):
@@ -208,17 +211,6 @@ class SceneBuilder:
                 "head_diameter": 0.8,
                 "color": _colour((0.1, 0.1, 0.1)),
             }
-            points = [{"x": px, "y": py, "z": 0.0} for px, py in self.trails[rid]]
-            trail = {
-                "type": 0,
-                "pose": _pose(0.0, 0.0, 0.0),
-                "thickness": 2.0,
-                "scale_invariant": True,
-                "points": points,
-                "color": _colour(rgb, 0.8),
-                "colors": [],
-                "indices": [],
-            }
             label = {
                 "pose": _pose(x, y + self.body.D + 1.5, 0.0, 1.0),
                 "billboard": True,
@@ -227,7 +219,22 @@ class SceneBuilder:
                 "color": _colour((0.0, 0.0, 0.0)),
                 "text": f"{rid} {mode}" if live else f"{rid} failed",
             }
-            entities.append(_entity(t, rid, cylinders=[body, ring], arrows=[arrow], lines=[trail], texts=[label]))
+            entities.append(_entity(t, rid, cylinders=[body, ring], arrows=[arrow], texts=[label]))
+            start = self.last.get(rid)
+            self.last[rid] = (x, y)
+            if start is not None:
+                trail = {
+                    "type": 0,
+                    "pose": _pose(0.0, 0.0, 0.0),
+                    "thickness": 2.0,
+                    "scale_invariant": True,
+                    "points": [{"x": start[0], "y": start[1], "z": 0.0}, {"x": x, "y": y, "z": 0.0}],
+                    "color": _colour(rgb, 0.8),
+                    "colors": [],
+                    "indices": [],
+                }
+                segment = f"{rid}/trail/{self.updates}"
+                entities.append(_entity(t, segment, TRAIL_POINTS * period, lines=[trail]))
         return json.dumps({"deletions": [], "entities": entities}).encode()
 
 

@@ -201,8 +201,16 @@ def test_viewer_channels_follow_foxglove_schemas(logs: dict[str, object]) -> Non
     stamp = scene["entities"][0]["timestamp"]
     t = stamp["sec"] + stamp["nsec"] / 1e9
     truth = next(g for g in run.truths if abs(g.t - t) < 1e-9)
-    labels = [e["texts"][0]["text"] for e in scene["entities"]]
+    labels = [e["texts"][0]["text"] for e in scene["entities"] if e["texts"]]
     assert labels == [f"{rid} {mode}" for rid, mode in zip(truth.ids, truth.modes, strict=True)]
+    # Each update adds one trail segment per robot, from its previous point, which the viewer keeps for 10 s.
+    segments = [e for e in scene["entities"] if e["lines"]]
+    assert [e["id"].split("/")[0] for e in segments] == list(truth.ids)
+    assert all(e["lifetime"] == {"sec": 10, "nsec": 0} and len(e["lines"][0]["points"]) == 2 for e in segments)
+    previous = {e["id"]: e for e in scenes[49]["entities"]}
+    for e, rid in zip(segments, truth.ids, strict=True):
+        x, y = (previous[rid]["cylinders"][0]["pose"]["position"][k] for k in "xy")
+        assert e["lines"][0]["points"][0] == {"x": x, "y": y, "z": 0.0}
 
 
 def test_export_adds_viewer_channels_to_a_plain_log(tmp_path: Path) -> None:

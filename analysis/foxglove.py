@@ -174,7 +174,6 @@ class SceneBuilder:
     body: Body
     period: float = SCENE_PERIOD
     last: dict[str, tuple[float, float]] = field(default_factory=dict)
-    updates: int = 0
     next_time: float = 0.0
 
     def update(self, truth: Truth) -> bytes | None:
@@ -183,7 +182,6 @@ class SceneBuilder:
             return None
         period = self.period * max(1.0, len(truth.ids) / SCENE_ROBOTS)
         self.next_time = truth.t + period
-        self.updates += 1
         t = truth.t
         entities = []
         for rid, (x, y, th), mode, live in zip(truth.ids, truth.poses, truth.modes, truth.live, strict=True):
@@ -233,7 +231,7 @@ class SceneBuilder:
                     "colors": [],
                     "indices": [],
                 }
-                segment = f"{rid}/trail/{self.updates}"
+                segment = f"{rid}/trail/{truth.tick}"  # unique across a run's log segments too
                 entities.append(_entity(t, segment, TRAIL_POINTS * period, lines=[trail]))
         return json.dumps({"deletions": [], "entities": entities}).encode()
 

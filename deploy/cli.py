@@ -408,13 +408,13 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     if verdict.divergence is not None:
         print(f"verify: DIVERGED at {verdict.divergence}", file=sys.stderr)
         return 1
+    bad = f"; {verdict.undecodable} robot samples did not decode" if verdict.undecodable else ""
     if not any(verdict.robots.values()):
-        bad = verdict.undecodable
-        why = f"; {bad} robot samples did not decode (another wire version?)" if bad else ""
-        print(f"verify: nothing to check (no observations with commands in the log{why})", file=sys.stderr)
+        print(f"verify: nothing to check (no observations with commands in the log{bad})", file=sys.stderr)
         return 1
     skipped = sum(verdict.missing.values())
-    print(f"verify: ok, every recorded command recomputed exactly (ticks checked: {checked}; {skipped} unanswered)")
+    counts = f"ticks checked: {checked}; {skipped} unanswered{bad}"
+    print(f"verify: ok, every recorded command recomputed exactly ({counts})")
     return 0
 
 

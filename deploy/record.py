@@ -44,7 +44,8 @@ END_GRACE = 1.0
 still in flight: the robots' last ones), or after END_LIMIT seconds at most."""
 END_LIMIT = 10.0
 PROGRESS_PERIOD = 0.01
-"""Seconds between two progress reports at most (the world allows RECORDER_LAG ticks: 1 280 ticks/s at this)."""
+"""Seconds between two progress reports at most (with the world's RECORDER_LAG of 128 ticks, reports this
+often hold back only a world faster than 12 800 ticks/s)."""
 PROGRESS = encode_map("recorded", {})
 """The progress report's payload; its attachment is the stamp of the newest ground truth written."""
 

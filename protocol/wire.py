@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import fields
 from typing import Any
 
 import msgpack
@@ -34,8 +33,24 @@ MAX_LEADERS = 8
 MAX_TEXT = 256
 MAX_COORD = 1e9
 MAX_TICK = 1 << 53
-STATE_FIELDS = tuple(f.name for f in fields(Broadcast))
-"""The positions of a state's array: Broadcast's own fields, in its order."""
+STATE_FIELDS = (
+    "id",
+    "tick",
+    "t",
+    "x",
+    "y",
+    "theta",
+    "v",
+    "omega",
+    "priority",
+    "mode",
+    "leaders",
+    "ref",
+    "lead",
+    "stuck",
+)
+"""The positions of a state's array: Broadcast's fields in its order, pinned here so that a change to Broadcast
+cannot change the format unnoticed (a test holds the two equal)."""
 _STATE_LEN = len(STATE_FIELDS)
 
 

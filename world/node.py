@@ -36,6 +36,7 @@ from formation.protocol.transport import (
     await_tokens,
     collect_info,
     open_session,
+    report,
     serve_info,
 )
 from formation.protocol.wire import (
@@ -59,6 +60,8 @@ STALL = 0.5
 RECORDER_LAG = 128
 """Lockstep: ticks the world may run ahead of the newest ground truth the recorder has written, so that a
 killed recorder loses at most these and its flush interval (its queue, unbounded by this, held 1 200 ticks)."""
+RECORDER_PATIENCE = 5.0
+"""Seconds the world is held by a present recorder that does not catch up before it says so (on stderr)."""
 LOCAL = ".world"
 """Robot-key chunk of the world's own wake-up samples (never a valid robot id)."""
 TICK = b"tick"
@@ -197,6 +200,9 @@ class World:
 
     def _command(self, cmd: Command) -> None:
         now = self.heard_at[cmd.id] = time.perf_counter()
+        held = self.commands.get(cmd.id)
+        if held is not None and cmd.tick == held.tick:
+            return  # a repeat for a tick already answered (the robot's watchdog holding it): timed once, not kept
         if cmd.tick == self.tick:
             latency = now - self.published_at
             self.stats.latencies.append(latency)
@@ -216,7 +222,6 @@ class World:
                 # A failed robot answering again is behind: in lockstep the world no longer waits for it, so its
                 # answers come a few ticks late; once rejoined it is waited for and catches up.
                 self.rejoin(cmd.id)
-        held = self.commands.get(cmd.id)
         if held is None or cmd.tick > held.tick:
             self.commands[cmd.id] = cmd
 
@@ -324,8 +329,11 @@ class _Watcher(threading.Thread):
         self.recorded_tick = -1
         """The newest tick whose ground truth the recorder says it has written (-1: none yet)."""
         self.dt_ns = dt * 1e9
+        self.recorder_new = False
+        """A recorder (re)appeared: it reports only once it has written ground truth, which the world must give it."""
         self.held = False
         """The world is waiting for the recorder to catch up: wake it when the recorder says it has."""
+        self.held_since: float | None = None
         self.stopping = threading.Event()
         self.last_wake = 0.0
         self.lost: list[str] = []
@@ -345,7 +353,9 @@ class _Watcher(threading.Thread):
                     self.lost.append(rid)
                     woke = True
             while (sample := self.recorder.try_recv()) is not None:
-                self.recorder_up = sample.kind == zenoh.SampleKind.PUT
+                up = sample.kind == zenoh.SampleKind.PUT
+                self.recorder_new = self.recorder_new or (up and not self.recorder_up)  # its history repeats it
+                self.recorder_up = up
                 woke = True
             while (sample := self.progress.try_recv()) is not None:
                 stamp = decode_stamp(None if sample.attachment is None else sample.attachment.to_bytes())
@@ -373,10 +383,23 @@ class _Watcher(threading.Thread):
         """Lockstep: whether the recorder is there and at most RECORDER_LAG ticks behind `tick`; if not, the
         watcher wakes the world when that changes."""
         self.held = True  # before the check: progress that arrives after it then wakes the world
-        ready = self.recorder_up and tick - self.recorded_tick <= RECORDER_LAG
-        if ready:
-            self.held = False
-        return ready
+        if self.recorder_new and self.recorder_up:
+            # A new recorder starts from here: the old one's last report would hold the world before it can write.
+            self.recorder_new = False
+            self.recorded_tick = max(self.recorded_tick, tick - 1)
+        if self.recorder_up and tick - self.recorded_tick <= RECORDER_LAG:
+            self.held, self.held_since = False, None
+            return True
+        now = time.perf_counter()
+        if self.held_since is None:
+            self.held_since = now
+        elif self.recorder_up and now - self.held_since > RECORDER_PATIENCE:
+            self.held_since = now  # said again every RECORDER_PATIENCE while it lasts
+            report(
+                f"world: held at tick {tick} for {RECORDER_PATIENCE:g} s: the recorder's newest report "
+                f"(record/progress) is tick {self.recorded_tick}, more than {RECORDER_LAG} behind"
+            )
+        return False
 
     def close(self) -> None:
         self.stopping.set()

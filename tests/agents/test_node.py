@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import zenoh
@@ -15,6 +16,16 @@ from formation.protocol.wire import decode_command, decode_event
 from ..protocol.test_transport import flags, zenoh_config
 
 
+class CountedEvent(threading.Event):
+    """A threading.Event that counts the watchdog's sleeps: each is one wake-up of its thread."""
+
+    sleeps = 0
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.sleeps += 1
+        return super().wait(timeout)
+
+
 def test_the_watchdog_holds_the_robot_only_once_the_world_has_been_quiet_for_its_timeout() -> None:
     keys = FleetKeys("watchdogtest")
     timeout = 1.0
@@ -22,6 +33,7 @@ def test_the_watchdog_holds_the_robot_only_once_the_world_has_been_quiet_for_its
         commands = session.declare_subscriber(keys.cmd("F1"), zenoh.handlers.FifoChannel(64))
         events = session.declare_subscriber(keys.event("**"), zenoh.handlers.FifoChannel(64))
         watchdog = WorldWatchdog(session, keys, "F1", session.declare_publisher(keys.cmd("F1"), **BLOCKING), timeout)
+        watchdog.stopping = CountedEvent()
         watchdog.start()
         try:
             # Observations every 50 ms for 2.5 timeouts: the watchdog, asleep until the newest would be stale, is quiet.
@@ -29,6 +41,8 @@ def test_the_watchdog_holds_the_robot_only_once_the_world_has_been_quiet_for_its
                 watchdog.heard(Observation("F1", tick, tick * 0.05, 0.0, 0.0, 0.0))
                 time.sleep(0.05)
             assert commands.try_recv() is None and events.try_recv() is None
+            # It slept until the newest observation would be stale (about once a second), not once per tick.
+            assert watchdog.stopping.sleeps <= 8
             last_heard = time.monotonic()
             hold = commands.recv()
             quiet = time.monotonic() - last_heard

@@ -83,10 +83,11 @@ def test_a_stalled_recorder_holds_the_lockstep_world_within_the_recorder_lag(fle
         (recorder,) = role_pids(fleet, "record")
         os.kill(recorder, signal.SIGSTOP)
         try:
+            # Both waits together stay under the robots' 3 s world timeout, so that they keep quiet.
             stopped_at = newest(0.05)
-            held_at = newest(3.0)
+            held_at = newest(2.0)
             assert held_at - stopped_at <= 2 * RECORDER_LAG + 50, (stopped_at, held_at)
-            assert newest(1.0) in (-1, held_at)  # held: nothing new for a second
+            assert newest(0.5) in (-1, held_at)  # held: nothing new for half a second
         finally:
             os.kill(recorder, signal.SIGCONT)
         out, err = run.communicate(timeout=300)

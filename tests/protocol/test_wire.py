@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import msgpack
 import pytest
@@ -20,6 +20,7 @@ from formation.protocol.wire import (
     VERSION,
     VERSIONS,
     _checked_state,
+    _exact_key,
     _plain_state,
     decode_broadcast,
     decode_command,
@@ -66,6 +67,15 @@ def test_payloads_are_plain_msgpack_maps_and_a_state_is_an_array_of_its_fields_i
         False,
     ]
     assert msgpack.unpackb(encode_command(Command("F2", 7, 1.5, -0.3, "vr")))["version"] == VERSION
+
+
+def test_the_state_layout_is_broadcasts_fields_and_the_dedup_key_tells_every_field_apart() -> None:
+    assert tuple(f.name for f in fields(Broadcast)) == STATE_FIELDS
+    changed = {"id": "F9", "tick": 99, "priority": 7, "mode": "vr", "leaders": ("F2",), "lead": False, "stuck": True}
+    for name in STATE_FIELDS:
+        if name != "ref":  # a relayed state has none
+            other = replace(REF, **{name: changed.get(name, 123.0)})
+            assert _exact_key(other) != _exact_key(REF), name
 
 
 def test_an_observation_writes_each_relayed_state_once_and_tells_minus_zero_from_zero() -> None:

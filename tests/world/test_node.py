@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -11,7 +12,7 @@ from formation.analysis.log import LogWriter, read_run
 from formation.protocol.keys import FleetKeys
 from formation.protocol.messages import Command
 from formation.protocol.transport import ZenohOptions
-from formation.world.node import LATE_WINDOW, World
+from formation.world.node import LATE_WINDOW, RECORDER_LAG, World, _Watcher
 from tests.conftest import scenario
 
 
@@ -68,3 +69,54 @@ def _command(rid: str, tick: int) -> bytes:
     from formation.protocol.wire import encode_command
 
     return encode_command(Command(rid, tick, 1.0, 0.0, "vr"))
+
+
+def test_a_repeated_command_for_an_answered_tick_is_timed_once_and_not_kept() -> None:
+    """A robot's watchdog repeats its tick as a hold (v = 0) when the world is quiet: not a second answer."""
+    from formation.protocol.wire import encode_command
+
+    sc = scenario("column")
+    keys = FleetKeys("worldnodetest3")
+    with zenoh.open(ZenohOptions(fleet=keys.fleet).config()) as session:
+        world = World(sc.world_config(), session, keys, "lockstep", 2.0)
+        world.begin_tick()
+        world.accept(keys.cmd("F1"), _command("F1", 0))
+        world.accept(keys.cmd("F1"), encode_command(Command("F1", 0, 0.0, 0.0, "hold")))
+    assert len(world.stats.latencies) == 1 and world.commands["F1"].v == 1.0
+
+
+def test_the_lockstep_world_stays_within_the_recorder_lag_and_gives_a_new_recorder_its_start() -> None:
+    from formation.deploy.record import PROGRESS
+    from formation.protocol.wire import encode_stamp
+
+    dt = scenario("column").run.dt
+    keys = FleetKeys("worldnodetest4")
+
+    def until(condition: Callable[[], bool]) -> None:
+        deadline = time.monotonic() + 30.0
+        while not condition():
+            assert time.monotonic() < deadline, "the watcher never saw it"
+            time.sleep(0.01)
+
+    with zenoh.open(ZenohOptions(fleet=keys.fleet).config()) as session:
+        watcher = _Watcher(session, keys, None, dt)
+        watcher.start()
+        try:
+            token = session.liveliness().declare_token(keys.service("recorder"))
+            until(lambda: watcher.recorder_up)
+            assert watcher.recorder_ready(0) and watcher.recorder_ready(RECORDER_LAG - 1)
+            assert not watcher.recorder_ready(RECORDER_LAG)  # nothing written yet: tick -1
+            session.put(keys.recorded, PROGRESS, attachment=encode_stamp(50 * dt))
+            until(lambda: watcher.recorded_tick == 50)
+            assert watcher.recorder_ready(50 + RECORDER_LAG) and not watcher.recorder_ready(51 + RECORDER_LAG)
+            token.undeclare()
+            until(lambda: not watcher.recorder_up)
+            assert not watcher.recorder_ready(50)
+            # A new recorder can only report once it has written ground truth: it gets the lag from here.
+            token = session.liveliness().declare_token(keys.service("recorder"))
+            until(lambda: watcher.recorder_up)
+            assert watcher.recorder_ready(51 + RECORDER_LAG) and watcher.recorded_tick == 50 + RECORDER_LAG
+            assert not watcher.recorder_ready(51 + 2 * RECORDER_LAG)
+            token.undeclare()
+        finally:
+            watcher.close()

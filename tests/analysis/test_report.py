@@ -160,7 +160,8 @@ def test_independent_mcap_checker_accepts_our_logs(logs: dict[str, object]) -> N
         assert "passed MCAP doctor checks" in " ".join(done.stdout.split())
 
 
-@pytest.mark.parametrize("fraction", [0.31, 0.64, 0.97])
+# Cuts within the data: the last few per cent of a log are its summary and what follows the last ground truth.
+@pytest.mark.parametrize("fraction", [0.31, 0.64, 0.9])
 def test_a_truncated_log_is_analysed_and_repaired(logs: dict[str, object], tmp_path: Path, fraction: float) -> None:
     data = Path(logs["run"]).read_bytes()  # type: ignore[arg-type]
     cut = tmp_path / "cut.mcap"

@@ -55,22 +55,9 @@ _STATE_LEN = len(STATE_FIELDS)
 
 
 def _state_row(b: Broadcast, ref: Any) -> list[Any]:
-    return [
-        b.id,
-        b.tick,
-        b.t,
-        b.x,
-        b.y,
-        b.theta,
-        b.v,
-        b.omega,
-        b.priority,
-        b.mode,
-        list(b.leaders),
-        ref,
-        b.lead,
-        b.stuck,
-    ]
+    """The state's array, with `ref` in the ref slot (spelt out, not read through STATE_FIELDS: the world encodes
+    a hundred observations a tick; test_wire holds the two orders equal). msgpack writes the tuple as an array."""
+    return [b.id, b.tick, b.t, b.x, b.y, b.theta, b.v, b.omega, b.priority, b.mode, b.leaders, ref, b.lead, b.stuck]
 
 
 _FLOATS = struct.Struct("<6d")
@@ -172,7 +159,8 @@ def _pack(doc: dict[str, Any]) -> bytes:
 
 def decode_broadcast(data: bytes) -> Broadcast:
     doc = _envelope(data, "pose")
-    return _state(doc.get("state"), "state.", None)
+    row = doc.get("state")
+    return _plain_state(row, None, False) or _checked_state(row, "state.", None, False)
 
 
 def decode_command(data: bytes) -> Command:
@@ -184,8 +172,14 @@ def decode_command(data: bytes) -> Command:
 def decode_observation(data: bytes) -> Observation:
     doc = _envelope(data, "obs")
     rows, relayed = _array(doc, "neighbours"), _array(doc, "refs")
-    refs = tuple(_state(row, f"refs[{i}].", (), relayed=True) for i, row in enumerate(relayed))
-    neighbours = tuple(_state(row, f"neighbours[{i}].", refs) for i, row in enumerate(rows))
+    # The fast check first; the checked one (and its label for the error) only for a state that fails it.
+    refs = tuple(
+        _plain_state(row, (), True) or _checked_state(row, f"refs[{i}].", (), True) for i, row in enumerate(relayed)
+    )
+    neighbours = tuple(
+        _plain_state(row, refs, False) or _checked_state(row, f"neighbours[{i}].", refs, False)
+        for i, row in enumerate(rows)
+    )
     t, x, y, theta = _numbers(doc, _POSE_NUMBERS[:4])
     return Observation(_text(doc, "id"), _tick(doc, "tick"), t, x, y, theta, neighbours)
 
@@ -328,16 +322,11 @@ def _plain_state(row: Any, refs: tuple[Broadcast, ...] | None, relayed: bool) ->
     return Broadcast(rid, tick, t, x, y, theta, v, omega, priority, mode, tuple(leaders), ref, lead, stuck)
 
 
-def _state(row: Any, where: str, refs: tuple[Broadcast, ...] | None, relayed: bool = False) -> Broadcast:
-    """A state array: its `ref` slot holds a nested state when `refs` is None (a pose message), else an index
-    into `refs` (an observation); a `relayed` state has none."""
-    plain = _plain_state(row, refs, relayed)
-    return plain if plain is not None else _checked_state(row, where, refs, relayed)
-
-
 def _checked_state(row: Any, where: str, refs: tuple[Broadcast, ...] | None, relayed: bool) -> Broadcast:
-    if not isinstance(row, list) or len(row) != len(STATE_FIELDS):
-        raise DecodeError(f"{where[:-1]}: must be an array of the {len(STATE_FIELDS)} fields {', '.join(STATE_FIELDS)}")
+    """A state array checked field by field, naming the first at fault: its `ref` slot holds a nested state when
+    `refs` is None (a pose message), else an index into `refs` (an observation); a `relayed` state has none."""
+    if not isinstance(row, list) or len(row) != _STATE_LEN:
+        raise DecodeError(f"{where[:-1]}: must be an array of the {_STATE_LEN} fields {', '.join(STATE_FIELDS)}")
     doc = dict(zip(STATE_FIELDS, row, strict=True))
     leaders = doc["leaders"]
     if not isinstance(leaders, list) or len(leaders) > MAX_LEADERS or not all(isinstance(s, str) for s in leaders):

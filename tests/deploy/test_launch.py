@@ -44,15 +44,16 @@ def wait_for_truth(path: Path, count: int, timeout: float = 120.0) -> None:
     raise AssertionError(f"{path} never reached {count} ground-truth samples")
 
 
-def role_pids(fleet: Fleet, role: str) -> list[int]:
-    """The fleet's processes whose command line names this subcommand (world, record, agent)."""
+def role_pids(fleet: Fleet, *roles: str) -> list[int]:
+    """The fleet's processes whose command line names one of these subcommands (router, world, record, agent)."""
+    wanted = {role.encode() for role in roles}
     found = []
     for pid in fleet.pids():
         try:
             argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
         except OSError:  # it ended since fleet.pids() saw it
             continue
-        if role.encode() in argv:
+        if wanted.intersection(argv):
             found.append(pid)
     return found
 

@@ -15,6 +15,7 @@ from formation.analysis.log import read_run
 from formation.analysis.report import motion_fields
 from formation.deploy.scenario import bundled
 from tests.conftest import Cli, Fleet
+from tests.deploy.test_launch import role_pids
 
 COLUMN = str(bundled("column"))
 
@@ -37,18 +38,6 @@ def namespaces_left(tag: str) -> list[str]:
     return [line for line in listed.splitlines() if line.startswith(f"fm{tag}-")]
 
 
-def role(pid: int) -> str | None:
-    """The formation subcommand a process runs; None for anything else (a launcher's fork before its exec of
-    `ip netns add` still carries the launcher's command line, in the launcher's namespace)."""
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            argv = f.read().decode(errors="replace").split("\0")
-    except OSError:
-        return None
-    after = argv.index("formation.deploy.cli") + 1 if "formation.deploy.cli" in argv else len(argv)
-    return argv[after] if after < len(argv) and argv[after] in ("router", "record", "world", "agent") else None
-
-
 def net_namespace(pid: int) -> str | None:
     try:
         return os.readlink(f"/proc/{pid}/ns/net")
@@ -65,8 +54,10 @@ def test_the_column_across_namespaces_is_the_loopback_run(fleet: Fleet, cli: Cli
     )  # fmt: skip
     seen: dict[int, str] = {}
     while run.poll() is None:
-        for pid in fleet.pids():
-            if pid != run.pid and role(pid) is not None and (ns := net_namespace(pid)) is not None:
+        # The fleet's own processes only: a launcher's fork before its exec of `ip netns add` still carries the
+        # launcher's command line, in the launcher's namespace.
+        for pid in role_pids(fleet, "router", "record", "world", "agent"):
+            if (ns := net_namespace(pid)) is not None:
                 seen[pid] = ns
         time.sleep(0.05)
     out, err = run.communicate(timeout=300)

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import zenoh
@@ -53,35 +54,35 @@ def test_a_command_after_its_tick_is_late_and_timed_from_its_own_observations(tm
 
 
 def test_a_late_command_past_the_window_is_counted_but_not_timed() -> None:
-    sc = scenario("column")
-    keys = FleetKeys("worldnodetest2")
-    with zenoh.open(ZenohOptions(fleet=keys.fleet).config()) as session:
-        world = World(sc.world_config(), session, keys, "realtime", 2.0)
+    with _column_world("worldnodetest2", "realtime") as world:
         world.begin_tick()
         for _ in range(LATE_WINDOW + 1):
             world.end_tick()
             world.begin_tick()
-        world.accept(keys.cmd("R"), _command("R", 0))
+        world.accept(world.keys.cmd("R"), _command("R", 0))
     assert world.stats.late_commands == 1 and world.stats.late_latencies == []
 
 
-def _command(rid: str, tick: int) -> bytes:
+def _command(rid: str, tick: int, v: float = 1.0, mode: str = "vr") -> bytes:
     from formation.protocol.wire import encode_command
 
-    return encode_command(Command(rid, tick, 1.0, 0.0, "vr"))
+    return encode_command(Command(rid, tick, v, 0.0, mode))
+
+
+@contextmanager
+def _column_world(fleet: str, clock: str) -> Iterator[World]:
+    """The column's world process state on a real zenoh session of its own (closed on the way out)."""
+    keys = FleetKeys(fleet)
+    with zenoh.open(ZenohOptions(fleet=keys.fleet).config()) as session:
+        yield World(scenario("column").world_config(), session, keys, clock, 2.0)
 
 
 def test_a_repeated_command_for_an_answered_tick_is_timed_once_and_not_kept() -> None:
     """A robot's watchdog repeats its tick as a hold (v = 0) when the world is quiet: not a second answer."""
-    from formation.protocol.wire import encode_command
-
-    sc = scenario("column")
-    keys = FleetKeys("worldnodetest3")
-    with zenoh.open(ZenohOptions(fleet=keys.fleet).config()) as session:
-        world = World(sc.world_config(), session, keys, "lockstep", 2.0)
+    with _column_world("worldnodetest3", "lockstep") as world:
         world.begin_tick()
-        world.accept(keys.cmd("F1"), _command("F1", 0))
-        world.accept(keys.cmd("F1"), encode_command(Command("F1", 0, 0.0, 0.0, "hold")))
+        world.accept(world.keys.cmd("F1"), _command("F1", 0))
+        world.accept(world.keys.cmd("F1"), _command("F1", 0, v=0.0, mode="hold"))
     assert len(world.stats.latencies) == 1 and world.commands["F1"].v == 1.0
 
 

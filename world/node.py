@@ -128,6 +128,9 @@ class World:
         """Deliver this tick's observations; `deadline` (realtime) is when they were due."""
         observations, self.state = begin_tick(self.params, self.state, self.rng)
         stamp = encode_stamp(self.state.time(self.params.dt))
+        # Every observation encoded before the first goes out: a robot woken by its own would otherwise take the
+        # cores from the world's encoding of the rest (at 100 robots the last went out 15 ms after the first).
+        outgoing = [(self.obs_pubs[rid], encode_observation(observations[rid])) for rid in self.ids]
         published = self.tick_started = time.perf_counter()
         k = self.tick
         self.published[k] = published
@@ -136,8 +139,8 @@ class World:
         if deadline is not None:
             self.stats.publish_lateness.append(published - deadline)
         # Failed robots still get observations: a robot that answers in time again rejoins.
-        for rid in self.ids:
-            self.obs_pubs[rid].put(encode_observation(observations[rid]), attachment=stamp)
+        for pub, payload in outgoing:
+            pub.put(payload, attachment=stamp)
 
     def fail(self, rid: str, why: str) -> None:
         """A robot is failed: it stops (v = 0) and stays in the world as an obstacle."""
@@ -300,7 +303,7 @@ class World:
         self.put(self.keys.event(e.kind, e.robot), encode_event(e), encode_stamp(e.t))
 
     def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
-        """Everything else the world says goes the same way as ground truth (blocking, express), so that it
+        """Everything else the world says goes the same way as ground truth (blocking, one queue), so that it
         arrives in the order it was said: the end notice after the last tick's samples."""
         self.session.put(key, payload, attachment=attachment, **BLOCKING)
 

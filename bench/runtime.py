@@ -8,8 +8,8 @@ pattern and topology: a router process, and as its clients a hub that publishes 
 one ground-truth sample per tick, one process per robot that answers with two samples (pose and command),
 and a recorder process that writes every sample to MCAP; the hub waits for all answers before the next
 tick. The payload sizes are the mean sizes of those messages in the real run's own log. There is no
-control, physics or message codec. It uses the same wake-up mechanisms as the runtime (FIFO receivers in
-hub and robots, a polled FIFO in the recorder).
+control, physics or message codec. It uses the runtime's publisher options (protocol.transport.BLOCKING)
+and the same wake-up mechanisms (FIFO receivers in hub and robots, a polled FIFO in the recorder).
 """
 
 from __future__ import annotations

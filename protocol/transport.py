@@ -36,8 +36,9 @@ BLOCKING: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK,
 """How every process publishes what it must not lose (commands, poses, observations, truth, events): never
 dropped under load (a put's default drops when the queue is busy). Not express: a put then only queues the
 sample (1-2 µs instead of 20-60 µs of the caller's time for its own write) and zenoh's transmit thread sends
-what has queued in one batch. An idle link sends at once; the world's 100 observations go out in a few
-writes instead of 100 (docs/runtime.md, "Measured"). The same for every sample, so their order is kept."""
+what has queued in one batch. An idle link sends at once. At 100 robots in lockstep the world sent 24 TCP
+segments per tick instead of 184 (docs/runtime.md, "Batched puts"). Every sample goes through the same
+queue, so their order is kept."""
 CLIENT_CONNECT_TIMEOUT = 30.0
 """Seconds a client keeps trying to reach the process it connects to (a router) when it starts."""
 ROUTER_WAIT_BEFORE_CLOSE = 1.0

@@ -129,7 +129,7 @@ class World:
         observations, self.state = begin_tick(self.params, self.state, self.rng)
         stamp = encode_stamp(self.state.time(self.params.dt))
         # Every observation encoded before the first goes out: a robot woken by its own would otherwise take the
-        # cores from the world's encoding of the rest (at 100 robots the last went out 15 ms after the first).
+        # cores from the world's encoding of the rest (at 100 robots the last then went out 15 ms after the first).
         outgoing = [(self.obs_pubs[rid], encode_observation(observations[rid])) for rid in self.ids]
         published = self.tick_started = time.perf_counter()
         k = self.tick

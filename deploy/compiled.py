@@ -26,6 +26,7 @@ CORE = (
     "protocol/unicycle.py",
     "protocol/body.py",
     "protocol/messages.py",
+    "protocol/wire.py",
     "protocol/spatial.py",
     "agents/geometry.py",
     "agents/laws.py",

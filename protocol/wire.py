@@ -249,7 +249,7 @@ def _column(doc: dict[str, Any], key: str, n: int) -> list[float]:
         set(map(type, values)) == {float}
         and min(values) >= -MAX_COORD
         and max(values) <= MAX_COORD
-        and math.isfinite(sum(values))
+        and math.isfinite(sum(values, 0.0))
     ):
         return values
     return [_number({key: v}, key, f"{key}[{i}].") for i, v in enumerate(values)]

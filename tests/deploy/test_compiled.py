@@ -62,10 +62,20 @@ def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, 
         assert list(build.glob(f"formation/{module[:-3]}.*.so")), module
     compiled_env = {**env, "PYTHONPATH": str(build)}
     which = subprocess.run(
-        [sys.executable, "-c", "from formation.deploy.compiled import engine; print(engine())"],
+        [sys.executable, "-c", "from formation.deploy.compiled import engine; import formation.protocol.wire as w; "
+         "print(engine(), w.__file__.endswith('.so'))"],
         env=compiled_env, capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
-    assert which.stdout.strip() == "compiled"
+    assert which.stdout.strip() == "compiled True"
+
+    # The compiled codec checks types at run time as CPython does not: its decoders must still raise only
+    # DecodeError on hostile bytes, so the codec's own tests (fuzzing included) run against the build.
+    codec_tests = Path(__file__).parents[1] / "protocol" / "test_wire.py"
+    codec = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(codec_tests)],
+        env=compiled_env, cwd=codec_tests.parents[2], capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert codec.returncode == 0, codec.stdout[-3000:] + codec.stderr[-2000:]
 
     args = ("simulate", "column", "--set", "run.duration=60", "--json")
     interpreted = cli(*args, env=env)

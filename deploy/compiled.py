@@ -38,7 +38,9 @@ CORE = (
     "world/model.py",
     "deploy/simulate.py",
 )
-"""What one tick runs (the world's tick and every robot's step), compiled; the rest stays interpreted."""
+"""What one tick runs (the world's tick, every robot's step and the wire codec they speak), compiled; the rest stays
+interpreted. The codec's tests run against the build (tests/deploy/test_compiled.py): compiled, it checks types at run
+time, and a decoder must still raise nothing but DecodeError."""
 STALE_BUILD = 3600.0
 """Seconds after which a leftover `.build-*` directory (a failed or killed build) is removed by the next build."""
 DONE = "complete"

@@ -43,6 +43,9 @@ interpreted. The codec's tests run against the build (tests/deploy/test_compiled
 time, and a decoder must still raise nothing but DecodeError."""
 STALE_BUILD = 3600.0
 """Seconds after which a leftover `.build-*` directory (a failed or killed build) is removed by the next build."""
+UNUSED_BUILD = 30 * 86400.0
+"""Seconds after which a complete build that nothing has used is removed by the next new build (every use of a
+build marks it used): without it the cache would keep one build per source version ever run, about 5 MB each."""
 DONE = "complete"
 """Written last into a finished build: a directory without it is an interrupted build, never used."""
 ENGINES = ("python", "compiled")
@@ -118,8 +121,11 @@ def _build(root: Path | None, quiet: bool) -> Path:
     files = _sources()
     target = (root or cache_root()) / build_key(files)
     if (target / DONE).exists():
+        with contextlib.suppress(OSError):  # a cache shared read-only is used, just not marked
+            os.utime(target / DONE)
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
+    prune_unused(target.parent, time.time())
     for old in target.parent.glob(".build-*"):
         with contextlib.suppress(OSError):  # another process may be removing it too
             if time.time() - old.stat().st_mtime > STALE_BUILD:
@@ -165,6 +171,24 @@ def _build(root: Path | None, quiet: bool) -> Path:
         if not keep:
             shutil.rmtree(work, ignore_errors=True)
     return target
+
+
+def prune_unused(root: Path, now: float) -> list[Path]:
+    """Remove the complete builds under `root` that were last used more than UNUSED_BUILD before `now`; returns
+    them. Only directories named as `build_key` names them and marked complete are touched."""
+    import re
+    import shutil
+
+    removed = []
+    for build_dir in root.iterdir():
+        done = build_dir / DONE
+        if not re.fullmatch(r"[0-9a-f]{20}", build_dir.name):
+            continue
+        with contextlib.suppress(OSError):  # another process may be removing it too
+            if now - done.stat().st_mtime > UNUSED_BUILD:
+                shutil.rmtree(build_dir)
+                removed.append(build_dir)
+    return removed
 
 
 def engine() -> str:

@@ -6,12 +6,23 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from formation.deploy.compiled import CORE, CompileError, build_key, engine
+from formation.deploy.compiled import (
+    CORE,
+    DONE,
+    UNUSED_BUILD,
+    CompileError,
+    _sources,
+    build,
+    build_key,
+    engine,
+    prune_unused,
+)
 from formation.deploy.scenario import bundled
 from formation.deploy.sweep import Job, trial
 from tests.conftest import Cli, Fleet
@@ -48,6 +59,32 @@ def test_the_build_key_follows_every_source_byte_and_the_c_flags(monkeypatch: py
     assert key != build_key({**files, "agents/extra.py": b""})
     monkeypatch.setenv("CFLAGS", "-O1")
     assert build_key(files) != key
+
+
+def test_builds_unused_for_a_month_are_pruned_and_nothing_else(tmp_path: Path) -> None:
+    now = time.time()
+    old, recent, unfinished = (tmp_path / (c * 20) for c in "abc")
+    foreign = tmp_path / "my-notes"
+    for folder in (old, recent, unfinished, foreign):
+        folder.mkdir()
+    for folder in (old, recent, foreign):
+        (folder / DONE).write_text("")
+    past = now - UNUSED_BUILD - 60.0
+    for path in (old / DONE, unfinished, foreign / DONE):
+        os.utime(path, (past, past))
+    assert prune_unused(tmp_path, now) == [old]
+    assert not old.exists() and recent.exists() and unfinished.exists() and foreign.exists()
+
+
+def test_using_a_build_marks_it_used(tmp_path: Path) -> None:
+    target = tmp_path / build_key(_sources())  # stands in for a finished build: build() then only uses it
+    target.mkdir()
+    (target / DONE).write_text("")
+    past = time.time() - UNUSED_BUILD - 60.0
+    os.utime(target / DONE, (past, past))
+    assert build(tmp_path) == target
+    assert time.time() - (target / DONE).stat().st_mtime < 60.0
+    assert prune_unused(tmp_path, time.time()) == []
 
 
 @pytest.mark.process

@@ -44,8 +44,10 @@ time, and a decoder must still raise nothing but DecodeError."""
 STALE_BUILD = 3600.0
 """Seconds after which a leftover `.build-*` directory (a failed or killed build) is removed by the next build."""
 UNUSED_BUILD = 30 * 86400.0
-"""Seconds after which a complete build that nothing has used is removed by the next new build (every use of a
-build marks it used): without it the cache would keep one build per source version ever run, about 5 MB each."""
+"""Seconds after which a complete build that no process has started from is removed by the next new build:
+without it the cache keeps one build per source version ever run, about 3 MB each."""
+KEY_LENGTH = 20
+"""Hex digits of a build's name (`build_key`)."""
 DONE = "complete"
 """Written last into a finished build: a directory without it is an interrupted build, never used."""
 ENGINES = ("python", "compiled")
@@ -100,7 +102,7 @@ def build_key(files: dict[str, bytes]) -> str:
     digest.update(f"{sys.version}|{sys.platform}|{_mypy_version()}|{_cflags()}|{'|'.join(CORE)}".encode())
     for name in sorted(files):
         digest.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
-    return digest.hexdigest()[:20]
+    return digest.hexdigest()[:KEY_LENGTH]
 
 
 def build(root: Path | None = None, quiet: bool = True) -> Path:
@@ -120,10 +122,14 @@ def _build(root: Path | None, quiet: bool) -> Path:
 
     files = _sources()
     target = (root or cache_root()) / build_key(files)
-    if (target / DONE).exists():
-        with contextlib.suppress(OSError):  # a cache shared read-only is used, just not marked
-            os.utime(target / DONE)
+    try:
+        os.utime(target / DONE)  # marks it used: see prune_unused
         return target
+    except FileNotFoundError:
+        pass  # not built yet (or just pruned): build it
+    except OSError:  # a cache this user may read but not write: used, not marked
+        if (target / DONE).exists():
+            return target
     target.parent.mkdir(parents=True, exist_ok=True)
     prune_unused(target.parent, time.time())
     for old in target.parent.glob(".build-*"):
@@ -156,8 +162,10 @@ def _build(root: Path | None, quiet: bool) -> Path:
             lines = log.read_text(errors="replace").strip().splitlines()
             first = next((line for line in lines if "error" in line), lines[-1] if lines else "no output")
             raise CompileError(f"mypyc could not build the compiled engine ({first}); full log in {log}")
-        shutil.rmtree(work / "build", ignore_errors=True)
+        for scratch in ("build", ".mypy_cache"):  # 12 of a build's 15 MB, and nothing imports them
+            shutil.rmtree(work / scratch, ignore_errors=True)
         (work / DONE).write_text(" ".join(CORE) + "\n")
+        (work / DONE).chmod(0o666)  # every user of a shared cache marks the build used
         work.chmod(0o755)  # mkdtemp made it private; a shared cache is read by others
         if target.exists() and not (target / DONE).exists():
             shutil.rmtree(target)  # what is left of a build someone deleted in part: never used, replaced
@@ -174,27 +182,40 @@ def _build(root: Path | None, quiet: bool) -> Path:
 
 
 def prune_unused(root: Path, now: float) -> list[Path]:
-    """Remove the complete builds under `root` that were last used more than UNUSED_BUILD before `now`; returns
-    them. Only directories named as `build_key` names them and marked complete are touched."""
-    import re
+    """Remove the complete builds under `root` that no process has started from for UNUSED_BUILD seconds before
+    `now` (each marks its build, in `build` and `engine`), except any on this process's path; returns them.
+    Only directories named like a build key and marked complete are touched."""
     import shutil
 
+    try:
+        entries = sorted(root.iterdir())
+    except OSError:  # a cache that can be written but not listed: nothing to prune
+        return []
+    on_path = {os.path.abspath(entry) for entry in sys.path}
     removed = []
-    for build_dir in root.iterdir():
-        done = build_dir / DONE
-        if not re.fullmatch(r"[0-9a-f]{20}", build_dir.name):
+    for build_dir in entries:
+        name = build_dir.name
+        if len(name) != KEY_LENGTH or name.strip("0123456789abcdef") or os.path.abspath(build_dir) in on_path:
             continue
         with contextlib.suppress(OSError):  # another process may be removing it too
-            if now - done.stat().st_mtime > UNUSED_BUILD:
-                shutil.rmtree(build_dir)
+            if now - (build_dir / DONE).stat().st_mtime > UNUSED_BUILD:
+                # Renamed first, in one step: a build half removed is then a `.build-*` leftover, never used.
+                doomed = root / f".build-pruned-{name}"
+                os.replace(build_dir, doomed)
                 removed.append(build_dir)
+                shutil.rmtree(doomed, ignore_errors=True)
     return removed
 
 
 def engine() -> str:
-    """Which engine this process is running: "compiled" when the agent step was imported from a mypyc build."""
+    """Which engine this process is running: "compiled" when the agent step was imported from a mypyc build
+    (whose use it then marks, as `build` does: a process started from PYTHONPATH never calls `build`)."""
     module = importlib.import_module("formation.agents.agent")
-    return "python" if str(module.__file__).endswith(".py") else "compiled"
+    if str(module.__file__).endswith(".py"):
+        return "python"
+    with contextlib.suppress(OSError):
+        os.utime(Path(str(module.__file__)).parents[2] / DONE)
+    return "compiled"
 
 
 def require_engine(wanted: str, who: str, hint: str) -> None:

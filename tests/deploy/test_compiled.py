@@ -15,6 +15,7 @@ import pytest
 from formation.deploy.compiled import (
     CORE,
     DONE,
+    KEY_LENGTH,
     UNUSED_BUILD,
     CompileError,
     _sources,
@@ -61,27 +62,46 @@ def test_the_build_key_follows_every_source_byte_and_the_c_flags(monkeypatch: py
     assert build_key(files) != key
 
 
-def test_builds_unused_for_a_month_are_pruned_and_nothing_else(tmp_path: Path) -> None:
+def _complete(folder: Path, last_used: float) -> Path:
+    folder.mkdir()
+    (folder / DONE).write_text("")
+    os.utime(folder / DONE, (last_used, last_used))
+    return folder
+
+
+def test_builds_unused_for_a_month_are_pruned_and_nothing_else(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     now = time.time()
-    old, recent, unfinished = (tmp_path / (c * 20) for c in "abc")
-    foreign = tmp_path / "my-notes"
-    for folder in (old, recent, unfinished, foreign):
-        folder.mkdir()
-    for folder in (old, recent, foreign):
-        (folder / DONE).write_text("")
-    past = now - UNUSED_BUILD - 60.0
-    for path in (old / DONE, unfinished, foreign / DONE):
-        os.utime(path, (past, past))
+    month = now - UNUSED_BUILD
+    old = _complete(tmp_path / ("a" * KEY_LENGTH), month - 60.0)
+    recent = _complete(tmp_path / ("b" * KEY_LENGTH), month + 60.0)
+    running = _complete(tmp_path / ("c" * KEY_LENGTH), month - 60.0)  # this process imports from it
+    in_flight = _complete(tmp_path / ".build-x", month - 60.0)  # `complete` is written before the rename
+    foreign = _complete(tmp_path / "my-notes", month - 60.0)
+    unfinished = tmp_path / ("d" * KEY_LENGTH)
+    unfinished.mkdir()
+    os.utime(unfinished, (month - 60.0, month - 60.0))
+    monkeypatch.syspath_prepend(str(running))
     assert prune_unused(tmp_path, now) == [old]
-    assert not old.exists() and recent.exists() and unfinished.exists() and foreign.exists()
+    assert not old.exists() and not list(tmp_path.glob(".build-pruned-*"))
+    assert all(p.exists() for p in (recent, running, in_flight, foreign, unfinished))
 
 
-def test_using_a_build_marks_it_used(tmp_path: Path) -> None:
-    target = tmp_path / build_key(_sources())  # stands in for a finished build: build() then only uses it
-    target.mkdir()
-    (target / DONE).write_text("")
-    past = time.time() - UNUSED_BUILD - 60.0
-    os.utime(target / DONE, (past, past))
+def _no_mypyc(*args: object, **kwargs: object) -> subprocess.CompletedProcess[bytes]:
+    return subprocess.CompletedProcess([], 1)
+
+
+def test_a_new_build_prunes_the_unused_ones(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    old = _complete(tmp_path / ("a" * KEY_LENGTH), time.time() - UNUSED_BUILD - 60.0)
+    monkeypatch.setattr(subprocess, "run", _no_mypyc)  # the build then fails at once, after pruning
+    with pytest.raises(CompileError, match="mypyc could not build"):
+        build(tmp_path)
+    assert not old.exists()
+
+
+def test_using_a_build_marks_it_used(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A finished build of these very sources: build() only uses it (mypyc would fail the test).
+    target = _complete(tmp_path / build_key(_sources()), time.time() - UNUSED_BUILD - 60.0)
+    monkeypatch.setattr(subprocess, "run", _no_mypyc)
     assert build(tmp_path) == target
     assert time.time() - (target / DONE).stat().st_mtime < 60.0
     assert prune_unused(tmp_path, time.time()) == []
@@ -98,21 +118,27 @@ def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, 
     for module in CORE:
         assert list(build.glob(f"formation/{module[:-3]}.*.so")), module
     compiled_env = {**env, "PYTHONPATH": str(build)}
+    long_ago = time.time() - UNUSED_BUILD
+    os.utime(build / DONE, (long_ago, long_ago))
     which = subprocess.run(
-        [sys.executable, "-c", "from formation.deploy.compiled import engine; import formation.protocol.wire as w; "
-         "print(engine(), w.__file__.endswith('.so'))"],
+        [sys.executable, "-c", "from formation.deploy.compiled import engine; print(engine())"],
         env=compiled_env, capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
-    assert which.stdout.strip() == "compiled True"
+    assert which.stdout.strip() == "compiled"
+    assert time.time() - (build / DONE).stat().st_mtime < 60.0  # a process started from it marks it used
 
-    # The compiled codec checks types at run time as CPython does not: its decoders must still raise only
-    # DecodeError on hostile bytes, so the codec's own tests (fuzzing included) run against the build.
+    # Compiled, the codec checks types at run time: its tests (fuzzing included) run on the build, the .so.
     codec_tests = Path(__file__).parents[1] / "protocol" / "test_wire.py"
+    run_tests = (
+        "import sys, pytest, formation.protocol.wire as w; assert w.__file__.endswith('.so'), w.__file__; "
+        f"sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', {str(codec_tests)!r}]))"
+    )
     codec = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(codec_tests)],
+        [sys.executable, "-c", run_tests],
         env=compiled_env, cwd=codec_tests.parents[2], capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert codec.returncode == 0, codec.stdout[-3000:] + codec.stderr[-2000:]
+    assert " passed" in codec.stdout and "skipped" not in codec.stdout, codec.stdout[-500:]
 
     args = ("simulate", "column", "--set", "run.duration=60", "--json")
     interpreted = cli(*args, env=env)

@@ -366,8 +366,8 @@ Record = Message3 | Metadata | Attachment
 class LogRecords:
     """The records of a log file, read in one pass: `messages()` yields every message (with its schema and
     channel) and meanwhile gathers the metadata and attachment records into `others`; iterating the object
-    gives both, messages first. A finished log is read through its summary; an unfinished one in file order,
-    up to its first incomplete record. `complete` says which, once reading has begun."""
+    gives both, messages first. Every log is read in file order, one chunk at a time, an unfinished one up to
+    its first incomplete record; `complete` says whether the file was finished, once reading has begun."""
 
     path: Path
     complete: bool = field(init=False, default=False)
@@ -380,13 +380,10 @@ class LogRecords:
     def messages(self) -> Iterator[Message3]:
         self.others = []
         with open(self.path, "rb") as stream:
-            reader = _finished_reader(stream)
-            self.complete = reader is not None
-            if reader is not None:
-                yield from reader.iter_messages(log_time_order=False)
-                self.others += [*reader.iter_metadata(), *reader.iter_attachments()]
-                return
+            self.complete = _finished_reader(stream) is not None
             stream.seek(0)
+            # Not mcap's seeking reader: asked for file order, it decompresses every chunk before it yields the
+            # first message, so reading held the whole log (190 MB for a 15 MB grid100 log; this, 21 MB).
             yield from _stream_messages(stream, self.others)
 
 

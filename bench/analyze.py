@@ -26,10 +26,27 @@ import time
 from pathlib import Path
 
 from mcap.reader import make_reader
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
 
 
 def mcap_alone(path: Path) -> int:
-    """Iterate every message with the garbage collector off, as analyze reads (the fastest the library goes)."""
+    """Iterate every message with the garbage collector off, as analyze reads, in file order one chunk at a time:
+    the fastest the library goes (its seeking reader, asked for file order, decompresses the whole file first
+    and was 15-25 % slower on a grid100 log)."""
+    n = 0
+    gc.disable()
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(f, skip_magic=False).records:
+                n += type(record) is Message
+    finally:
+        gc.enable()
+    return n
+
+
+def mcap_seeking(path: Path) -> int:
+    """The same through the library's usual call, `make_reader(f).iter_messages(log_time_order=False)`."""
     n = 0
     gc.disable()
     try:
@@ -109,19 +126,27 @@ def main() -> int:
                 check=True, capture_output=True,
             )  # fmt: skip
             print(f"wrote {path.stat().st_size / 1e6:.0f} MB in {time.perf_counter() - started:.0f} s")
-        ceilings, rates = [], []
+        ceilings, seeking, rates = [], [], []
         for _ in range(args.repeat):
             started = time.perf_counter()
             n = mcap_alone(path)
             ceilings.append(n / (time.perf_counter() - started))
             started = time.perf_counter()
+            seeking.append(mcap_seeking(path) / (time.perf_counter() - started))
+            started = time.perf_counter()
             doc = analyze(path)
             rates.append(doc["log"]["messages"] / (time.perf_counter() - started))
-            print(f"mcap alone {ceilings[-1]:9,.0f} msg/s   analyze {rates[-1]:9,.0f} msg/s", flush=True)
+            print(
+                f"mcap alone {ceilings[-1]:9,.0f} msg/s   (its seeking reader {seeking[-1]:9,.0f})   "
+                f"analyze {rates[-1]:9,.0f} msg/s",
+                flush=True,
+            )
         if args.against:
             against(args.against, path, args.repeat, Path(tmp))
     print(f"log: {n:,} messages, {doc['ticks']} ticks, {len(doc['robots'])} robots")
     print(f"mcap iteration alone: {max(ceilings):,.0f} messages/s (best of {args.repeat})")
+    print(f"  through make_reader's iter_messages: {max(seeking):,.0f} messages/s (analyze / it: "
+          f"{max(rates) / max(seeking):.2f})")  # fmt: skip
     print(f"formation analyze:    {max(rates):,.0f} messages/s (best of {args.repeat})")
     paired = sorted(r / c for r, c in zip(rates, ceilings, strict=True))
     print(

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import random
 import signal
 import time
+import tracemalloc
 from pathlib import Path
 
 import pytest
@@ -19,6 +21,7 @@ from formation.analysis.log import (
     RUN_METADATA,
     SCENARIO_ATTACHMENT,
     LogError,
+    LogRecords,
     LogWriter,
     NotALogError,
     _fast_appender,
@@ -67,6 +70,22 @@ def test_a_finished_log_reads_back_completely(tmp_path: Path) -> None:
     with open(path, "rb") as f:
         channel = next(iter(make_reader(f).get_summary().channels.values()))  # type: ignore[union-attr]
     assert channel.message_encoding == "msgpack"
+
+
+def test_reading_a_finished_log_holds_about_one_chunk_not_the_whole_log(tmp_path: Path) -> None:
+    path = tmp_path / "big.mcap"
+    with LogWriter(path) as writer:  # 24 MB of incompressible payloads: about 24 chunks of 1 MB
+        for k in range(12_000):
+            writer.write("formation/default/world/F1/obs", os.urandom(2048), 1000 + k, k * 10_000_000)
+    records = LogRecords(path)
+    tracemalloc.start()
+    try:
+        count = sum(1 for _ in records.messages())
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert records.complete and count == 12_000
+    assert peak < 8 << 20, f"{peak / 2**20:.1f} MB held while reading a 24 MB log"
 
 
 def test_the_fast_message_path_writes_the_bytes_of_mcaps_own_add_message() -> None:

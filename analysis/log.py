@@ -347,15 +347,13 @@ class RunLog:
     segments: int = 1
 
 
-def _finished_reader(stream: IO[bytes]) -> Any:
-    """A seeking reader of a finished file (footer and summary written); None for a file without a summary
-    or too short to hold a footer."""
+def _finished(stream: IO[bytes]) -> bool:
+    """Whether the file was finished (footer and summary written); False for a file without a summary or too
+    short to hold a footer."""
     try:
-        reader = make_reader(stream)
-        summary = reader.get_summary()
+        return make_reader(stream).get_summary() is not None
     except (*_TRUNCATED, OSError):  # a file shorter than a footer cannot even seek to where it would be
-        return None
-    return None if summary is None else reader
+        return False
 
 
 Message3 = tuple[Schema | None, ChannelRecord, Message]
@@ -380,7 +378,7 @@ class LogRecords:
     def messages(self) -> Iterator[Message3]:
         self.others = []
         with open(self.path, "rb") as stream:
-            self.complete = _finished_reader(stream) is not None
+            self.complete = _finished(stream)
             stream.seek(0)
             # Not mcap's seeking reader: asked for file order, it decompresses every chunk before it yields the
             # first message, so reading held the whole log (190 MB for a 15 MB grid100 log; this, 21 MB).

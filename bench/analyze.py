@@ -17,7 +17,6 @@ in the same run.
 from __future__ import annotations
 
 import argparse
-import gc
 import os
 import subprocess
 import sys
@@ -29,33 +28,21 @@ from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
+from formation.protocol.collector import collector_paused
+
 
 def mcap_alone(path: Path) -> int:
     """Iterate every message with the garbage collector off, as analyze reads, in file order one chunk at a time:
     the fastest the library goes (its seeking reader, asked for file order, decompresses the whole file first
     and was 15-25 % slower on a grid100 log)."""
-    n = 0
-    gc.disable()
-    try:
-        with open(path, "rb") as f:
-            for record in StreamReader(f, skip_magic=False).records:
-                n += type(record) is Message
-    finally:
-        gc.enable()
-    return n
+    with collector_paused(), open(path, "rb") as f:
+        return sum(type(record) is Message for record in StreamReader(f, skip_magic=False).records)
 
 
 def mcap_seeking(path: Path) -> int:
     """The same through the library's usual call, `make_reader(f).iter_messages(log_time_order=False)`."""
-    n = 0
-    gc.disable()
-    try:
-        with open(path, "rb") as f:
-            for _ in make_reader(f).iter_messages(log_time_order=False):
-                n += 1
-    finally:
-        gc.enable()
-    return n
+    with collector_paused(), open(path, "rb") as f:
+        return sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
 
 
 FRESH = """

@@ -14,6 +14,7 @@ checks that a sweep gives the same document both ways.
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import os
 import sys
@@ -213,9 +214,15 @@ def engine() -> str:
     module = importlib.import_module("formation.agents.agent")
     if str(module.__file__).endswith(".py"):
         return "python"
-    with contextlib.suppress(OSError):
-        os.utime(Path(str(module.__file__)).parents[2] / DONE)
+    _mark_used(Path(str(module.__file__)).parents[2])
     return "compiled"
+
+
+@functools.cache
+def _mark_used(build_dir: Path) -> None:
+    """Once per process (a sweep worker asks `engine` for every trial): this process started from the build."""
+    with contextlib.suppress(OSError):
+        os.utime(build_dir / DONE)
 
 
 def require_engine(wanted: str, who: str, hint: str) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import struct
 import time
 from array import array
@@ -22,11 +23,13 @@ from pathlib import Path
 from typing import IO, Any
 
 import msgpack
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Attachment, Message, MessageIndex, Metadata, Schema
+from mcap.records import Attachment, Chunk, Message, MessageIndex, Metadata, Schema
 from mcap.records import Channel as ChannelRecord
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import get_chunk_data_stream
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -57,7 +60,6 @@ Append = Callable[[int, int, bytes, int, int], None]
 """Writes one message record: channel id, log time, data, publish time, sequence."""
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 """A Message record up to its data (MCAP spec): opcode, record length, channel id, sequence, log and publish time."""
-_MESSAGE_OPCODE = 0x05
 
 
 def _stock_appender(writer: Writer) -> Append:
@@ -81,7 +83,7 @@ def _fast_appender(writer: Writer) -> Append:
     chunk_size: int = getattr(writer, "_Writer__chunk_size")  # noqa: B009
     finalize: Callable[[], None] = getattr(writer, "_Writer__finalize_chunk")  # noqa: B009
     records, indices, counts = chunk.record_writer, chunk.message_indices, stats.channel_message_counts
-    pack, fields = _MESSAGE_HEAD.pack, _MESSAGE_HEAD.size - 9
+    pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_HEAD.size - 9, int(Opcode.MESSAGE)
 
     def append(channel: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
         buffer = records._buffer  # a new BytesIO after every chunk
@@ -101,7 +103,7 @@ def _fast_appender(writer: Writer) -> Append:
             index = indices[channel] = MessageIndex(channel_id=channel, records=[])
         index.records.append((log_time, offset))
         chunk.num_messages += 1
-        buffer.write(pack(_MESSAGE_OPCODE, fields + len(data), channel, sequence, log_time, publish_time))
+        buffer.write(pack(opcode, fields + len(data), channel, sequence, log_time, publish_time))
         buffer.write(data)
         if buffer.tell() > chunk_size:
             finalize()
@@ -358,50 +360,133 @@ def _finished(stream: IO[bytes]) -> bool:
 
 Message3 = tuple[Schema | None, ChannelRecord, Message]
 Record = Message3 | Metadata | Attachment
+RawMessage = tuple[ChannelRecord, int, int, int, bytes]
+"""One message as the chunk walk yields it: its channel, sequence, log time, publish time and data."""
 
 
 @dataclass
 class LogRecords:
     """The records of a log file, read in one pass: `messages()` yields every message (with its schema and
     channel) and meanwhile gathers the metadata and attachment records into `others`; iterating the object
-    gives both, messages first. Every log is read in file order, one chunk at a time, an unfinished one up to
-    its first incomplete record; `complete` says whether the file was finished, once reading has begun."""
+    gives both, messages first; `raw()` yields the same messages as plain tuples, for a reader that needs only
+    their fields. Every log is read in file order, one chunk at a time, an unfinished one up to its first
+    incomplete record; `complete` says whether the file was finished, once reading has begun."""
 
     path: Path
     complete: bool = field(init=False, default=False)
     others: list[Metadata | Attachment] = field(init=False, default_factory=list)
+    schemas: dict[int, Schema] = field(init=False, default_factory=dict)
 
     def __iter__(self) -> Iterator[Record]:
         yield from self.messages()
         yield from self.others
 
     def messages(self) -> Iterator[Message3]:
+        schemas = self.schemas
+        for channel, sequence, log_time, publish_time, data in self.raw():
+            message = Message(
+                channel_id=channel.id, log_time=log_time, data=data, publish_time=publish_time, sequence=sequence
+            )
+            yield schemas.get(channel.schema_id), channel, message
+
+    def raw(self) -> Iterator[RawMessage]:
         self.others = []
+        self.schemas.clear()  # the same dict: `messages` holds it
         with open(self.path, "rb") as stream:
             self.complete = _finished(stream)
             stream.seek(0)
             # Not mcap's seeking reader: asked for file order, it decompresses every chunk before it yields the
             # first message, so reading held the whole log (190 MB for a 15 MB grid100 log; this, 21 MB).
-            yield from _stream_messages(stream, self.others)
+            yield from _stream_messages(stream, self.schemas, self.others)
 
 
-def _stream_messages(stream: IO[bytes], others: list[Metadata | Attachment]) -> Iterator[Message3]:
-    schemas: dict[int, Schema] = {}
+def _stream_messages(
+    stream: IO[bytes], schemas: dict[int, Schema], others: list[Metadata | Attachment]
+) -> Iterator[RawMessage]:
+    """The file's messages whose channel is known, in file order, one chunk in memory at a time."""
     channels: dict[int, ChannelRecord] = {}
     try:
-        for record in StreamReader(stream, skip_magic=False).records:
-            if isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is not None:
-                    yield schemas.get(channel.schema_id), channel, record
-            elif isinstance(record, ChannelRecord):
-                channels[record.id] = record
-            elif isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Metadata | Attachment):
-                others.append(record)
+        for opcode, body in _file_records(stream):
+            if opcode == Opcode.CHUNK:
+                chunk, size = get_chunk_data_stream(_parse(Chunk, body))  # the library's decompression
+                records = chunk.read(size)
+            else:  # a record outside any chunk is walked as a chunk of one
+                records = _RECORD_HEAD.pack(opcode, len(body)) + body
+            yield from _walk(records, channels, schemas, others)
     except _TRUNCATED:
         return
+
+
+_RECORD_HEAD = struct.Struct("<BQ")
+"""Every record's opcode and length (MCAP spec); its body follows."""
+_MESSAGE_FIELDS = struct.Struct("<HIQQ")
+"""A Message record's fixed fields: channel id, sequence, log time, publish time; its data follows."""
+_READ = {Opcode.CHUNK, Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, Opcode.METADATA, Opcode.ATTACHMENT}
+"""The top-level records a reader needs: the indexes and statistics (a tenth of the records) are skipped unread."""
+
+
+def _file_records(stream: IO[bytes]) -> Iterator[tuple[int, bytes]]:
+    """(opcode, body) of each top-level record in _READ after the magic, up to the footer or the first record the
+    file does not hold whole (an unfinished log)."""
+    size = os.fstat(stream.fileno()).st_size
+    position = stream.seek(len(MAGIC))
+    head = _RECORD_HEAD.size
+    while True:
+        raw = stream.read(head)
+        if len(raw) < head:
+            return
+        opcode, length = _RECORD_HEAD.unpack(raw)
+        position += head + length
+        if position > size:  # a record cut off by the end of the file (or a damaged length): never allocated
+            return
+        if opcode in _READ:
+            yield opcode, stream.read(length)
+        elif opcode == Opcode.FOOTER:
+            return
+        else:
+            stream.seek(length, os.SEEK_CUR)
+
+
+def _parse(record: Any, body: bytes) -> Any:
+    """A record other than a message, by the library's own parser for its type."""
+    return record.read(ReadDataStream(BytesIO(body)))
+
+
+_OTHERS: dict[int, type[Metadata | Attachment]] = {Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment}
+
+
+def _walk(
+    records: bytes, channels: dict[int, ChannelRecord], schemas: dict[int, Schema], others: list[Metadata | Attachment]
+) -> Iterator[RawMessage]:
+    """The messages among a run of records, by one struct unpack each instead of mcap's record objects read field
+    by field (three quarters of analyze's time went to mcap's StreamReader); channel, schema, metadata and
+    attachment records are parsed by the library. tests/analysis/test_log.py checks that this reads exactly
+    what the StreamReader does."""
+    head, fields = _RECORD_HEAD.unpack_from, _MESSAGE_FIELDS.unpack_from
+    skip, fixed = _RECORD_HEAD.size, _MESSAGE_FIELDS.size
+    end = len(records)
+    offset = 0
+    while offset < end:
+        opcode, length = head(records, offset)
+        body = offset + skip
+        offset = body + length
+        if offset > end:
+            raise EOFError(f"a record of {length} bytes runs past the end of its chunk")
+        if opcode == Opcode.MESSAGE:
+            if length < fixed:
+                raise EOFError(f"a message record of {length} bytes is shorter than its fields")
+            channel_id, sequence, log_time, publish_time = fields(records, body)
+            channel = channels.get(channel_id)
+            if channel is not None:
+                yield channel, sequence, log_time, publish_time, records[body + fixed : offset]
+        elif opcode == Opcode.CHANNEL:
+            channel = _parse(ChannelRecord, records[body:offset])
+            channels[channel.id] = channel
+        elif opcode == Opcode.SCHEMA:
+            schema = _parse(Schema, records[body:offset])
+            schemas[schema.id] = schema
+        elif opcode in _OTHERS:
+            others.append(_parse(_OTHERS[opcode], records[body:offset]))
 
 
 def segment_path(path: Path, n: int) -> Path:
@@ -459,29 +544,29 @@ def _read_run(path: Path) -> RunLog:
     # Per channel id: its topic, its role (_role) and the publish time of each of its messages (raw uint64s,
     # so that the million observations and commands cost one append each; counts and tick sets come after).
     channels: dict[int, tuple[str, str, tuple[str, str] | None, array[int]]] = {}
-    for _, channel, message in source.messages():
-        role = channels.get(message.channel_id)
+    for channel, _, _, publish_time, data in source.raw():
+        role = channels.get(channel.id)
         if role is None:
-            role = channels[message.channel_id] = (channel.topic, *_role(channel.topic), array("Q"))
-        role[3].append(message.publish_time)
+            role = channels[channel.id] = (channel.topic, *_role(channel.topic), array("Q"))
+        role[3].append(publish_time)
         kind = role[1]
         if not kind:
             continue
         if kind == "truth":
             try:
-                truth = decode_truth(message.data)
+                truth = decode_truth(data)
             except ValueError:
                 log.invalid += 1
                 continue
             truths.setdefault(truth.tick, truth)
         elif kind == "event":
             try:
-                log.events.append(decode_event(message.data))
+                log.events.append(decode_event(data))
             except ValueError:
                 log.invalid += 1
         elif kind == "stats":
-            log.stats = _plain_map(message.data)
-        elif kind == "timing" and not _timing(log, message.data):
+            log.stats = _plain_map(data)
+        elif kind == "timing" and not _timing(log, data):
             log.invalid += 1
     for record in source.others:
         if isinstance(record, Metadata):

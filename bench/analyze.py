@@ -4,9 +4,10 @@
 
 Writes (once) the wedge30 scenario's log with `formation simulate --out` (30 robots, 91 samples a tick),
 then times in the same run: the mcap library iterating every message of the file (the ceiling: no
-decoding, no work, garbage collector off as in analyze), and `analysis.report.analyze` producing the full
-document. Reports both rates and
-their ratio (target >= 0.8).
+decoding, no work, garbage collector off as in analyze), analyze's own reader alone (mcap's decompression and
+our chunk walk, yielding every message and doing nothing with it), and `analysis.report.analyze` producing the
+full document. Reports the rates and analyze's ratio to the library's (target >= 0.8) and to its own reader's
+(what its work costs on top of reading).
 
 With `--against REV` it then times, in --repeat back-to-back triples of fresh processes (as the command
 runs), mcap alone, the analyze of git revision REV of this repository (a temporary worktree put first on
@@ -28,6 +29,7 @@ from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
+from formation.analysis.log import LogRecords
 from formation.protocol.collector import collector_paused
 
 
@@ -37,6 +39,13 @@ def mcap_alone(path: Path) -> int:
     and was 15-25 % slower on a grid100 log)."""
     with collector_paused(), open(path, "rb") as f:
         return sum(type(record) is Message for record in StreamReader(f, skip_magic=False).records)
+
+
+def our_reader(path: Path) -> int:
+    """The messages as analyze's own reader yields them (`LogRecords.raw`: mcap's decompression, our chunk walk),
+    with nothing done with them: what analyze's work costs on top of its reading."""
+    with collector_paused():
+        return sum(1 for _ in LogRecords(path).raw())
 
 
 def mcap_seeking(path: Path) -> int:
@@ -113,7 +122,7 @@ def main() -> int:
                 check=True, capture_output=True,
             )  # fmt: skip
             print(f"wrote {path.stat().st_size / 1e6:.0f} MB in {time.perf_counter() - started:.0f} s")
-        ceilings, seeking, rates = [], [], []
+        ceilings, seeking, walks, rates = [], [], [], []
         for _ in range(args.repeat):
             started = time.perf_counter()
             n = mcap_alone(path)
@@ -121,11 +130,13 @@ def main() -> int:
             started = time.perf_counter()
             seeking.append(mcap_seeking(path) / (time.perf_counter() - started))
             started = time.perf_counter()
+            walks.append(our_reader(path) / (time.perf_counter() - started))
+            started = time.perf_counter()
             doc = analyze(path)
             rates.append(doc["log"]["messages"] / (time.perf_counter() - started))
             print(
                 f"mcap alone {ceilings[-1]:9,.0f} msg/s   (its seeking reader {seeking[-1]:9,.0f})   "
-                f"analyze {rates[-1]:9,.0f} msg/s",
+                f"analyze's reader alone {walks[-1]:9,.0f}   analyze {rates[-1]:9,.0f} msg/s",
                 flush=True,
             )
         if args.against:
@@ -134,6 +145,7 @@ def main() -> int:
     print(f"mcap iteration alone: {max(ceilings):,.0f} messages/s (best of {args.repeat})")
     print(f"  through make_reader's iter_messages: {max(seeking):,.0f} messages/s (analyze / it: "
           f"{max(rates) / max(seeking):.2f})")  # fmt: skip
+    print(f"analyze's own reader alone: {max(walks):,.0f} messages/s (analyze / it: {max(rates) / max(walks):.2f})")
     print(f"formation analyze:    {max(rates):,.0f} messages/s (best of {args.repeat})")
     paired = sorted(r / c for r, c in zip(rates, ceilings, strict=True))
     print(

@@ -13,6 +13,9 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Attachment, Message, Metadata, Schema
+from mcap.records import Channel as ChannelRecord
+from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -109,6 +112,91 @@ def test_the_fast_message_path_writes_the_bytes_of_mcaps_own_add_message() -> No
 
     fast = log_bytes(_fast_appender)
     assert len(fast) > 3 * LogWriter.chunk_size and fast == log_bytes(_stock_appender)
+
+
+def library_records(path: Path) -> tuple[list[tuple[object, ...]], list[object]]:
+    """What mcap's own StreamReader reads of a file, up to the first record it cannot: the messages of known
+    channels (schema name, topic, sequence, times, data) and the metadata and attachment records."""
+    channels: dict[int, ChannelRecord] = {}
+    schemas: dict[int, str] = {}
+    messages: list[tuple[object, ...]] = []
+    others: list[object] = []
+    with open(path, "rb") as f:
+        try:
+            for r in StreamReader(f, skip_magic=False).records:
+                if isinstance(r, Schema):
+                    schemas[r.id] = r.name
+                elif isinstance(r, ChannelRecord):
+                    channels[r.id] = r
+                elif isinstance(r, Message) and r.channel_id in channels:
+                    channel = channels[r.channel_id]
+                    messages.append(
+                        (schemas.get(channel.schema_id), channel.topic, r.sequence, r.log_time, r.publish_time, r.data)
+                    )
+                elif isinstance(r, Metadata | Attachment):
+                    others.append(r)
+        except Exception:  # the library has many ways of saying "cut here"
+            pass
+    return messages, others
+
+
+def our_records(path: Path) -> tuple[list[tuple[object, ...]], list[object]]:
+    records = LogRecords(path)
+    messages = [
+        (None if schema is None else schema.name, channel.topic, m.sequence, m.log_time, m.publish_time, m.data)
+        for schema, channel, m in records.messages()
+    ]
+    raw = LogRecords(path)
+    assert [(c.topic, *rest) for c, *rest in raw.raw()] == [m[1:] for m in messages]
+    return messages, records.others
+
+
+def mixed_log(path: Path, compression: CompressionType, chunked: bool) -> None:
+    """Several chunks, a schema, channels registered midway, metadata and an attachment between messages, empty
+    and large payloads, receipt times out of order."""
+    rng = random.Random(11)
+    with open(path, "wb") as out:
+        writer = Writer(out, chunk_size=4096, compression=compression, use_chunking=chunked)
+        writer.start(profile="p", library="l")
+        schema = writer.register_schema("s", "jsonschema", b'{"type": "object"}')
+        channels = [writer.register_channel("a", MessageEncoding.MessagePack, 0)]
+        for k in range(3000):
+            if k in (400, 1700):
+                channels.append(writer.register_channel(f"c{k}", MessageEncoding.JSON, schema, {"k": str(k)}))
+            if k in (900, 2500):
+                writer.add_metadata(f"m{k}", {"k": str(k)})
+                writer.add_attachment(k, k, f"at{k}", "text/plain", rng.randbytes(300))
+            data = rng.randbytes(rng.choice((0, 1, 30, 900)))
+            writer.add_message(rng.choice(channels), 10**9 + k - rng.randrange(50), data, k, k % 65536)
+        writer.finish()
+
+
+@pytest.mark.parametrize(
+    ("compression", "chunked"),
+    [
+        (CompressionType.ZSTD, True),
+        (CompressionType.LZ4, True),
+        (CompressionType.NONE, True),
+        (CompressionType.NONE, False),
+    ],
+)
+def test_the_chunk_walk_reads_what_mcaps_stream_reader_reads_whole_or_cut(
+    tmp_path: Path, compression: CompressionType, chunked: bool
+) -> None:
+    whole = tmp_path / "whole.mcap"
+    mixed_log(whole, compression, chunked)
+    expected = library_records(whole)
+    assert len(expected[0]) == 3000 and len(expected[1]) == 4
+    assert our_records(whole) == expected
+    data, cut = whole.read_bytes(), tmp_path / "cut.mcap"
+    for end in sorted({*random.Random(3).sample(range(9, len(data)), 60), len(data) - 1}):
+        cut.write_bytes(data[:end])
+        assert our_records(cut) == library_records(cut), f"cut at {end} of {len(data)} bytes"
+    # A damaged length (the first record after the header claims 2**62 bytes) ends the read, allocating nothing.
+    header_end = 8 + 9 + int.from_bytes(data[9:17], "little")
+    damaged = data[: header_end + 1] + (2**62).to_bytes(8, "little") + data[header_end + 9 :]
+    cut.write_bytes(damaged)
+    assert our_records(cut) == library_records(cut) == ([], [])
 
 
 @pytest.mark.parametrize("fraction", [0.2, 0.5, 0.77, 0.999])

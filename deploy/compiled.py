@@ -19,6 +19,7 @@ import importlib
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from formation.protocol.errors import FormationError
 
@@ -96,6 +97,85 @@ def _cflags() -> str:
     return f"{os.environ.get('CFLAGS', '')} -ffp-contract=off".strip()
 
 
+def native_inits(source: str) -> str:
+    """The module's source with an explicit `__init__` written into each frozen dataclass, for mypyc to compile.
+
+    mypyc compiles the methods a class's source holds; the `__init__` that `dataclasses` generates at import is
+    interpreted, and it was about half of a compiled tick (0.3-1.2 us a construction, against 0.03 compiled).
+    The `__init__` written here takes the dataclass's own parameters in its order, with its defaults (a
+    default_factory runs when its parameter is left out: None stands for that), and stores each field
+    natively; `dataclasses` keeps an `__init__` the class defines. A class with anything else (ClassVar,
+    InitVar, keyword-only or init=False fields, its own `__init__` or `__post_init__`) is left as it is. Only
+    the copy in a build is rewritten; `tests/deploy/test_compiled.py` checks each class's signature against the
+    dataclass's."""
+    import ast
+
+    tree = ast.parse(source)
+    lines = source.splitlines(keepends=True)
+    for node in sorted(_frozen_dataclasses(tree), key=lambda n: -(n.end_lineno or 0)):
+        init = _init_source(source, node)
+        if init is not None:
+            indent = " " * node.body[0].col_offset
+            at = node.end_lineno or 0
+            lines[at:at] = [f"{indent}{line}\n" if line else "\n" for line in ["", *init]]
+    return "".join(lines)
+
+
+def _frozen_dataclasses(tree: object) -> list[Any]:
+    import ast
+
+    found = []
+    for node in ast.walk(tree):  # type: ignore[arg-type]
+        if not isinstance(node, ast.ClassDef):
+            continue
+        for decorator in node.decorator_list:
+            if (
+                isinstance(decorator, ast.Call)
+                and isinstance(decorator.func, ast.Name)
+                and decorator.func.id == "dataclass"
+                and any(k.arg == "frozen" and isinstance(k.value, ast.Constant) and k.value.value is True
+                        for k in decorator.keywords)
+            ):  # fmt: skip
+                found.append(node)
+    return found
+
+
+def _init_source(source: str, cls: Any) -> list[str] | None:
+    """The lines of the class's `__init__`, or None when it cannot be written exactly (see native_inits)."""
+    import ast
+
+    params, body = ["self"], []
+    for statement in cls.body:
+        if isinstance(statement, ast.FunctionDef) and statement.name in ("__init__", "__post_init__"):
+            return None
+        if not isinstance(statement, ast.AnnAssign):
+            continue
+        if not isinstance(statement.target, ast.Name):
+            return None
+        name, annotation = statement.target.id, ast.get_source_segment(source, statement.annotation) or ""
+        if "ClassVar" in annotation or "InitVar" in annotation or "KW_ONLY" in annotation:
+            return None
+        value = statement.value
+        if isinstance(value, ast.Call) and isinstance(value.func, ast.Name) and value.func.id == "field":
+            keywords = {k.arg: k.value for k in value.keywords}
+            if value.args or set(keywords) - {"default", "default_factory"}:
+                return None
+            if "default_factory" in keywords:
+                if "None" in annotation:
+                    return None  # None already means something for this field
+                factory = ast.get_source_segment(source, keywords["default_factory"])
+                params.append(f"{name}: {annotation} | None = None")
+                body.append(f"self.{name} = {factory}() if {name} is None else {name}  # type: ignore")
+                continue
+            value = keywords.get("default")
+        default = "" if value is None else f" = {ast.get_source_segment(source, value)}"
+        params.append(f"{name}: {annotation}{default}")
+        body.append(f"self.{name} = {name}  # type: ignore")
+    if len(params) == 1:
+        return None
+    return [f"def __init__({', '.join(params)}) -> None:", *(f"    {line}" for line in body)]
+
+
 def build_key(files: dict[str, bytes]) -> str:
     import hashlib
 
@@ -145,7 +225,7 @@ def _build(root: Path | None, quiet: bool) -> Path:
         for name, data in files.items():
             path = work / "formation" / name
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(data)
+            path.write_bytes(native_inits(data.decode()).encode() if name in CORE else data)
         # mypyc names modules by their paths: formation/ must be a regular package in the build.
         (work / "formation" / "__init__.py").write_text('"""formation, compiled by mypyc (deploy/compiled.py)."""\n')
         # Third-party modules without type information (msgpack, zenoh, mcap) are Any to mypyc.

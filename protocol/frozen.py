@@ -4,11 +4,12 @@ A frozen dataclass's generated `__init__` stores each field through `object.__se
 `__setattr__` refuses), which looks the method up again for every field: the column's simulation spent 17 %
 of its time there. `fast_frozen_inits` gives each such class of a module an `__init__` that stores every
 field through its slot's own descriptor instead: the same parameters, defaults and default factories, the
-same values stored, in about half the time. It does the same for the native classes of the mypyc-compiled
-engine (their attributes are getset descriptors; mypyc leaves `__init__` to the dataclasses module, so it is
-interpreted there too). Nothing else of the class changes (`__setattr__` still raises FrozenInstanceError; eq,
-hash, repr, replace and pickling are the dataclass's). A class it cannot mirror exactly (keyword-only or
-init=False fields, InitVar, `__post_init__`, fields kept in the instance's __dict__) keeps its own `__init__`.
+same values stored, in about half the time. It would do the same for a native class of the mypyc-compiled
+engine (its attributes are getset descriptors), but the build writes every frozen dataclass of the core a
+compiled `__init__` (deploy/compiled.py: `native_inits`), which this leaves alone. Nothing else of the class
+changes (`__setattr__` still raises FrozenInstanceError; eq, hash, repr, replace and pickling are the
+dataclass's). A class it cannot mirror exactly (keyword-only or init=False fields, InitVar, `__post_init__`,
+fields kept in the instance's __dict__) keeps its own `__init__`.
 """
 
 from __future__ import annotations

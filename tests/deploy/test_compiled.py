@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import importlib
 import json
 import os
 import subprocess
@@ -22,6 +25,7 @@ from formation.deploy.compiled import (
     build,
     build_key,
     engine,
+    native_inits,
     prune_unused,
 )
 from formation.deploy.scenario import bundled
@@ -60,6 +64,33 @@ def test_the_build_key_follows_every_source_byte_and_the_c_flags(monkeypatch: py
     assert key != build_key({**files, "agents/extra.py": b""})
     monkeypatch.setenv("CFLAGS", "-O1")
     assert build_key(files) != key
+
+
+def test_each_frozen_dataclass_of_the_core_gets_an_init_with_the_dataclass_parameters() -> None:
+    written = 0
+    for path in CORE:
+        module = importlib.import_module("formation." + path[:-3].replace("/", "."))
+        tree = ast.parse(native_inits(Path(str(module.__file__)).read_text()))
+        for node in ast.walk(tree):
+            cls = getattr(module, node.name, None) if isinstance(node, ast.ClassDef) else None
+            if cls is None or not dataclasses.is_dataclass(cls) or not cls.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+                continue
+            init = next(f for f in node.body if isinstance(f, ast.FunctionDef) and f.name == "__init__")
+            args = init.args.args[1:]
+            defaults = [None] * (len(args) - len(init.args.defaults)) + list(init.args.defaults)
+            fields = dataclasses.fields(cls)
+            assert [a.arg for a in args] == [f.name for f in fields], cls
+            for f, default in zip(fields, defaults, strict=True):
+                if f.default_factory is not dataclasses.MISSING:
+                    assert isinstance(default, ast.Constant) and default.value is None, (cls, f.name)
+                elif f.default is dataclasses.MISSING:
+                    assert default is None, (cls, f.name)
+                else:
+                    assert default is not None, (cls, f.name)
+                    value = eval(ast.unparse(default), vars(module))
+                    assert value is f.default or value == f.default, (cls, f.name)  # `is`: math.nan
+            written += 1
+    assert written >= 25  # every frozen dataclass of the core: none has a field the transform cannot write
 
 
 def _complete(folder: Path, last_used: float) -> Path:
@@ -121,10 +152,11 @@ def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, 
     long_ago = time.time() - UNUSED_BUILD
     os.utime(build / DONE, (long_ago, long_ago))
     which = subprocess.run(
-        [sys.executable, "-c", "from formation.deploy.compiled import engine; print(engine())"],
+        [sys.executable, "-c", "from formation.deploy.compiled import engine; from formation.protocol.messages import "
+         "Broadcast; print(engine(), hasattr(Broadcast.__init__, '__code__'))"],
         env=compiled_env, capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
-    assert which.stdout.strip() == "compiled"
+    assert which.stdout.split() == ["compiled", "False"]  # the messages' __init__ compiled too (native_inits)
     assert time.time() - (build / DONE).stat().st_mtime < 60.0  # a process started from it marks it used
 
     # Compiled, the codec checks types at run time: its tests (fuzzing included) run on the build, the .so.

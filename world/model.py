@@ -408,7 +408,8 @@ def begin_tick(
 ) -> tuple[dict[str, Observation], WorldState]:
     """Every robot's observation for this tick; what arrived leaves the pipe."""
     observations, pending = observe(params, state, state.pending, rng)
-    return observations, replace(state, pending=pending)
+    # Built directly, as in integrate: dataclasses.replace was a twentieth of a compiled tick.
+    return observations, WorldState(state.tick, state.poses, pending, state.close, state.velocities, state.saturated)
 
 
 @dataclass(frozen=True, slots=True)

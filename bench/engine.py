@@ -3,7 +3,8 @@
     python bench/engine.py [--trials 100] [--workers 2] [--repeat 3]
 
 Builds the compiled engine (deploy/compiled.py; once per source version, cached), then in the same run:
-- `formation simulate column --json` end to end (process start to exit), best of --repeat, per engine;
+- `formation simulate column --json` end to end (process start to exit), best of --repeat: interpreted, with
+  `--engine compiled` (the process restarts itself on the build) and with the build on PYTHONPATH;
 - `formation sweep column --trials N --json` on --workers local processes, per engine;
 and checks that both engines give the same documents apart from `wall_time` (it exits 1 if not). The ratio
 compiled / interpreted is the gain; the issue's targets (simulate <= 1 s, 1000 trials <= 60 s on two cores)
@@ -47,18 +48,26 @@ def main() -> int:
     engines = {"python": env, "compiled": {**env, "PYTHONPATH": str(where)}}
     same = True
 
+    # The compiled engine both ways: `--engine compiled` (the process restarts itself on the build) and the
+    # build on PYTHONPATH (no restart).
+    ways = {
+        "python": ([], env),
+        "compiled": (["--engine", "compiled"], env),
+        "PYTHONPATH": ([], engines["compiled"]),
+    }
     sims: dict[str, float] = {}
     docs: dict[str, dict[str, Any]] = {}
-    for name, engine_env in engines.items():
+    for name, (extra, engine_env) in ways.items():
         walls = []
         for _ in range(args.repeat):
-            wall, docs[name] = timed(["simulate", "column", "--json"], engine_env)
+            wall, docs[name] = timed(["simulate", "column", "--json", *extra], engine_env)
             walls.append(wall)
         sims[name] = min(walls)
-    same &= docs["python"] == docs["compiled"]
+    same &= docs["python"] == docs["compiled"] == docs["PYTHONPATH"]
     print(f"simulate column.toml end to end (best of {args.repeat}), target <= 1 s:")
     for name, wall in sims.items():
-        print(f"  {name:9} {wall:6.2f} s")
+        label = {"compiled": "compiled (--engine compiled)", "PYTHONPATH": "compiled (build on PYTHONPATH)"}
+        print(f"  {label.get(name, name):31} {wall:6.2f} s")
     print(f"  compiled / interpreted speed: {sims['python'] / sims['compiled']:.2f}x; same summary: {same}")
 
     sweep = ["sweep", "column", "--trials", str(args.trials), "--workers", str(args.workers), "--json"]

@@ -104,6 +104,8 @@ def _scenario_path(args: argparse.Namespace) -> str:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    if args.engine is not None:
+        _on_engine(args.engine, "simulate")  # first: a process that becomes another imports nothing it need not
     from formation.deploy.scenario import load_scenario
     from formation.deploy.simulate import simulate
     from formation.world.faults import refuse_process_faults
@@ -115,6 +117,26 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
     _print_summary(result.summary(window), args.json)
     return 0
+
+
+SWITCHED = "FORMATION_SWITCHED_ENGINE"
+"""Set in the environment of a command that `_on_engine` restarted on a build: it must then run compiled."""
+
+
+def _on_engine(wanted: str, who: str) -> None:
+    """Make this process run the wanted engine: asked for the compiled one while interpreted, it becomes the same
+    command started from the build (built now if the cache lacks it), once; otherwise it must be running it."""
+    import os
+
+    from formation.deploy.compiled import build, child_command, engine, require_engine
+
+    if wanted == "compiled" and engine() == "python" and SWITCHED not in os.environ:
+        command = [*child_command(build(quiet=False)), *sys.argv[1:]]
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(command[0], command, {**os.environ, SWITCHED: "1"})  # same pid: signals, exit code
+    hint = "its build did not load compiled" if wanted == "compiled" else "PYTHONPATH holds a compiled build"
+    require_engine(wanted, who, hint)
 
 
 def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
@@ -612,6 +634,11 @@ def build_parser() -> argparse.ArgumentParser:
         "scenario", "controller", "summary", "edits", "faults",
     )  # fmt: skip
     sim.add_argument("--out", metavar="FILE.mcap", help="also write the run's messages to an MCAP log")
+    sim.add_argument(
+        "--engine", choices=ENGINES,
+        help="compiled: the same core compiled by mypyc (built once into the cache); default: the engine this "
+        "process runs (interpreted, unless PYTHONPATH holds a build)",
+    )  # fmt: skip
     sim.set_defaults(handler=_cmd_simulate)
 
     run = command(

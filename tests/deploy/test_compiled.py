@@ -177,6 +177,12 @@ def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, 
     compiled = cli(*args, env=compiled_env)
     assert interpreted.returncode == 0 and compiled.returncode == 0, interpreted.stderr + compiled.stderr
     assert _without_wall_time(compiled.stdout) == _without_wall_time(interpreted.stdout)
+    # Becomes the same command on the build (exec), which refuses to go on unless it runs compiled.
+    switched = cli(*args, "--engine", "compiled", env=env)
+    assert switched.returncode == 0 and "building" not in switched.stderr, switched.stderr
+    assert _without_wall_time(switched.stdout) == _without_wall_time(interpreted.stdout)
+    refused = cli(*args, "--engine", "python", env=compiled_env)
+    assert refused.returncode == 1 and refused.stderr.count("\n") == 1 and "compiled engine" in refused.stderr
 
     sweep = ("sweep", "column", "--trials", "4", "--seed", "3", "--set", "run.duration=40", "--json")
     python_doc = cli(*sweep, env=env)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 from formation.agents.geometry import desired_slot, slot_velocity
 from formation.agents.laws import LeaderPoint, Pose, Vec2
@@ -51,8 +50,9 @@ def is_obstacle(peer_rank: float) -> bool:
     return peer_rank < BAND
 
 
-class Peer(NamedTuple):
-    """A neighbour as this robot believes it is now (a NamedTuple: built per neighbour per tick)."""
+@dataclass(frozen=True, slots=True)
+class Peer:
+    """A neighbour as this robot believes it is now (built per neighbour per tick)."""
 
     id: str
     x: float

@@ -14,7 +14,7 @@ import os
 import struct
 import time
 from array import array
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cache
@@ -334,6 +334,8 @@ class RunLog:
     counts: dict[str, int]
     complete: bool
     invalid: int = 0
+    damaged_chunks: int = 0
+    """Chunks that held a record that did not fit in them: the rest of each was skipped (`LogRecords.damaged`)."""
     stats: dict[str, Any] | None = None
     """The world's `world/stats` sample: clock, wall time, latency, missed ticks."""
     events: list[Event] = field(default_factory=list)
@@ -370,58 +372,59 @@ class LogRecords:
     channel) and meanwhile gathers the metadata and attachment records into `others`; iterating the object
     gives both, messages first; `raw()` yields the same messages as plain tuples, for a reader that needs only
     their fields. Every log is read in file order, one chunk at a time, an unfinished one up to its first
-    incomplete record; `complete` says whether the file was finished, once reading has begun."""
+    incomplete record; `complete` says whether the file was finished, and `damaged` how many chunks held a
+    record that did not fit (their rest is skipped), once reading has begun."""
 
     path: Path
     complete: bool = field(init=False, default=False)
     others: list[Metadata | Attachment] = field(init=False, default_factory=list)
-    schemas: dict[int, Schema] = field(init=False, default_factory=dict)
+    damaged: int = field(init=False, default=0)
 
     def __iter__(self) -> Iterator[Record]:
         yield from self.messages()
         yield from self.others
 
     def messages(self) -> Iterator[Message3]:
-        schemas = self.schemas
-        for channel, sequence, log_time, publish_time, data in self.raw():
+        schemas: dict[int, Schema] = {}
+        for channel, sequence, log_time, publish_time, data in self._read(schemas):
             message = Message(
                 channel_id=channel.id, log_time=log_time, data=data, publish_time=publish_time, sequence=sequence
             )
             yield schemas.get(channel.schema_id), channel, message
 
     def raw(self) -> Iterator[RawMessage]:
-        self.others = []
-        self.schemas.clear()  # the same dict: `messages` holds it
+        return self._read({})
+
+    def _read(self, schemas: dict[int, Schema]) -> Iterator[RawMessage]:
+        self.others, self.damaged = [], 0
         with open(self.path, "rb") as stream:
             self.complete = _finished(stream)
             stream.seek(0)
             # Not mcap's seeking reader: asked for file order, it decompresses every chunk before it yields the
             # first message, so reading held the whole log (190 MB for a 15 MB grid100 log; this, 21 MB).
-            yield from _stream_messages(stream, self.schemas, self.others)
-
-
-def _stream_messages(
-    stream: IO[bytes], schemas: dict[int, Schema], others: list[Metadata | Attachment]
-) -> Iterator[RawMessage]:
-    """The file's messages whose channel is known, in file order, one chunk in memory at a time."""
-    channels: dict[int, ChannelRecord] = {}
-    try:
-        for opcode, body in _file_records(stream):
-            if opcode == Opcode.CHUNK:
-                chunk, size = get_chunk_data_stream(_parse(Chunk, body))  # the library's decompression
-                records = chunk.read(size)
-            else:  # a record outside any chunk is walked as a chunk of one
-                records = _RECORD_HEAD.pack(opcode, len(body)) + body
-            yield from _walk(records, channels, schemas, others)
-    except _TRUNCATED:
-        return
+            channels: dict[int, ChannelRecord] = {}
+            try:
+                for opcode, body in _file_records(stream):
+                    if opcode == Opcode.CHUNK:
+                        chunk, size = get_chunk_data_stream(_parse(Chunk, body))  # the library's decompression
+                        records = chunk.read(size)
+                    elif opcode in _OTHERS:
+                        self.others.append(_parse(_OTHERS[opcode], body))
+                        continue
+                    else:  # a message, channel or schema outside any chunk is walked as a chunk of one
+                        records = _RECORD_HEAD.pack(opcode, len(body)) + body
+                    if (yield from _walk(records, channels, schemas)):
+                        self.damaged += 1
+            except _TRUNCATED:
+                return
 
 
 _RECORD_HEAD = struct.Struct("<BQ")
 """Every record's opcode and length (MCAP spec); its body follows."""
 _MESSAGE_FIELDS = struct.Struct("<HIQQ")
 """A Message record's fixed fields: channel id, sequence, log time, publish time; its data follows."""
-_READ = {Opcode.CHUNK, Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, Opcode.METADATA, Opcode.ATTACHMENT}
+_OTHERS: dict[int, type[Metadata | Attachment]] = {Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment}
+_READ = {Opcode.CHUNK, Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, *_OTHERS}
 """The top-level records a reader needs: the indexes and statistics (a tenth of the records) are skipped unread."""
 
 
@@ -452,29 +455,28 @@ def _parse(record: Any, body: bytes) -> Any:
     return record.read(ReadDataStream(BytesIO(body)))
 
 
-_OTHERS: dict[int, type[Metadata | Attachment]] = {Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment}
-
-
 def _walk(
-    records: bytes, channels: dict[int, ChannelRecord], schemas: dict[int, Schema], others: list[Metadata | Attachment]
-) -> Iterator[RawMessage]:
-    """The messages among a run of records, by one struct unpack each instead of mcap's record objects read field
-    by field (three quarters of analyze's time went to mcap's StreamReader); channel, schema, metadata and
-    attachment records are parsed by the library. tests/analysis/test_log.py checks that this reads exactly
-    what the StreamReader does."""
+    records: bytes, channels: dict[int, ChannelRecord], schemas: dict[int, Schema]
+) -> Generator[RawMessage, None, bool]:
+    """The messages among a chunk's records, by one struct unpack each instead of mcap's record objects read field
+    by field (three quarters of analyze's time went to mcap's StreamReader); channel and schema records are
+    parsed by the library. Returns whether the chunk was damaged: a record that does not fit in it ends the
+    chunk, not the file. tests/analysis/test_log.py checks that this reads what the StreamReader does."""
     head, fields = _RECORD_HEAD.unpack_from, _MESSAGE_FIELDS.unpack_from
     skip, fixed = _RECORD_HEAD.size, _MESSAGE_FIELDS.size
     end = len(records)
     offset = 0
     while offset < end:
+        if end - offset < skip:
+            return True
         opcode, length = head(records, offset)
         body = offset + skip
         offset = body + length
         if offset > end:
-            raise EOFError(f"a record of {length} bytes runs past the end of its chunk")
+            return True
         if opcode == Opcode.MESSAGE:
             if length < fixed:
-                raise EOFError(f"a message record of {length} bytes is shorter than its fields")
+                return True
             channel_id, sequence, log_time, publish_time = fields(records, body)
             channel = channels.get(channel_id)
             if channel is not None:
@@ -485,8 +487,7 @@ def _walk(
         elif opcode == Opcode.SCHEMA:
             schema = _parse(Schema, records[body:offset])
             schemas[schema.id] = schema
-        elif opcode in _OTHERS:
-            others.append(_parse(_OTHERS[opcode], records[body:offset]))
+    return False
 
 
 def segment_path(path: Path, n: int) -> Path:
@@ -522,6 +523,7 @@ def _merge(log: RunLog, more: RunLog) -> None:
         log.counts[topic] = log.counts.get(topic, 0) + n
     log.events += more.events
     log.invalid += more.invalid
+    log.damaged_chunks += more.damaged_chunks
     log.complete = log.complete and more.complete
     log.stats = more.stats or log.stats
     log.processes = {**log.processes, **more.processes}
@@ -577,6 +579,7 @@ def _read_run(path: Path) -> RunLog:
         elif record.name == SCENARIO_ATTACHMENT:
             log.scenario_text = record.data.decode("utf-8", errors="replace")
     log.complete = source.complete
+    log.damaged_chunks = source.damaged
     log.truths = [truths[k] for k in sorted(truths)]
     observed: dict[str, list[array[int]]] = {}
     commanded: dict[str, list[array[int]]] = {}

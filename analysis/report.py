@@ -170,6 +170,7 @@ def _analyze(path: str | Path, window: tuple[float, float] | None) -> dict[str, 
         "clock": log.run.get("clock", ""),
         "messages": sum(log.counts.values()),
         "invalid": log.invalid,
+        "damaged_chunks": log.damaged_chunks,
         "truth_ticks_missing": int(ticks[-1] + 1 - len(ticks)),
         "warning": None
         if log.complete

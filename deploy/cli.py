@@ -105,7 +105,7 @@ def _scenario_path(args: argparse.Namespace) -> str:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.engine is not None:
-        _on_engine(args.engine, "simulate")  # first: a process that becomes another imports nothing it need not
+        _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: it may become another process
     from formation.deploy.scenario import load_scenario
     from formation.deploy.simulate import simulate
     from formation.world.faults import refuse_process_faults
@@ -123,20 +123,22 @@ SWITCHED = "FORMATION_SWITCHED_ENGINE"
 """Set in the environment of a command that `_on_engine` restarted on a build: it must then run compiled."""
 
 
-def _on_engine(wanted: str, who: str) -> None:
+def _on_engine(wanted: str, who: str, argv: Sequence[str]) -> None:
     """Make this process run the wanted engine: asked for the compiled one while interpreted, it becomes the same
-    command started from the build (built now if the cache lacks it), once; otherwise it must be running it."""
+    command (`argv`) started from the build (built now if the cache lacks it), once; otherwise it must be
+    running it already."""
     import os
 
     from formation.deploy.compiled import build, child_command, engine, require_engine
 
     if wanted == "compiled" and engine() == "python" and SWITCHED not in os.environ:
-        command = [*child_command(build(quiet=False)), *sys.argv[1:]]
+        command = [*child_command(build(quiet=False), environment=True), *argv]
         sys.stdout.flush()
         sys.stderr.flush()
         os.execve(command[0], command, {**os.environ, SWITCHED: "1"})  # same pid: signals, exit code
     hint = "its build did not load compiled" if wanted == "compiled" else "PYTHONPATH holds a compiled build"
     require_engine(wanted, who, hint)
+    os.environ.pop(SWITCHED, None)  # done: nothing this process starts inherits it
 
 
 def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
@@ -336,7 +338,12 @@ def format_analysis(doc: dict[str, Any]) -> str:
         format_summary(doc),
         "",
         f"log {doc['log']['path']}: {doc['log']['messages']} messages, "
-        f"{'complete' if doc['log']['complete'] else 'UNFINISHED'}, {doc['log']['invalid']} invalid",
+        f"{'complete' if doc['log']['complete'] else 'UNFINISHED'}, {doc['log']['invalid']} invalid"
+        + (
+            f", {doc['log']['damaged_chunks']} damaged chunks (their rest skipped)"
+            if doc["log"]["damaged_chunks"]
+            else ""
+        ),
     ]
     lines += ["", f"{'channel':<44}{'messages':>10}"]
     lines += [f"{topic:<44}{c['messages']:>10}" for topic, c in doc["channels"].items()]
@@ -796,6 +803,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     STOP.install()
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what a command restarting itself runs again
     # Started by `formation run`: end with it. The recorder is asked to finish its file, the rest just stop.
     follow_parent(signal.SIGTERM if args.command == "record" else signal.SIGKILL)
     try:

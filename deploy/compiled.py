@@ -102,11 +102,14 @@ def native_inits(source: str) -> str:
 
     mypyc compiles the methods a class's source holds; the `__init__` that `dataclasses` generates at import is
     interpreted, and it was about half of a compiled tick (0.3-1.2 us a construction, against 0.03 compiled).
-    The `__init__` written here takes the dataclass's own parameters in its order, with its defaults (a
-    default_factory runs when its parameter is left out: None stands for that), and stores each field
-    natively; `dataclasses` keeps an `__init__` the class defines. A class with anything else (ClassVar,
-    InitVar, keyword-only or init=False fields, its own `__init__` or `__post_init__`) is left as it is. Only
-    the copy in a build is rewritten; `tests/deploy/test_compiled.py` checks each class's signature against the
+    The `__init__` written here takes the dataclass's own parameters in its order, with its defaults, and stores
+    each field natively; `dataclasses` keeps an `__init__` the class defines. A default_factory runs when its
+    parameter is left out, for which None stands (so an explicit None, a type error for such a field, gets the
+    factory's value here and None interpreted). Only a plain case is rewritten: a class with bases, decorator
+    options beyond frozen/slots/eq/repr/order/unsafe_hash/match_args, ClassVar, InitVar or KW_ONLY annotations,
+    `field()` options beyond default and default_factory, an optional factory field, a default that names
+    anything the class body binds, or its own `__init__` or `__post_init__`, is left as it is. Only the copy in
+    a build is rewritten; `tests/deploy/test_compiled.py` checks each class's signature against the
     dataclass's."""
     import ast
 
@@ -121,21 +124,31 @@ def native_inits(source: str) -> str:
     return "".join(lines)
 
 
+_PLAIN_OPTIONS = {"frozen", "slots", "eq", "repr", "order", "unsafe_hash", "match_args"}
+"""Decorator options that leave the generated `__init__`'s signature as the fields in order."""
+
+
+def _named(node: object, name: str) -> bool:
+    """Whether an expression is `name` or `module.name`."""
+    import ast
+
+    return (isinstance(node, ast.Name) and node.id == name) or (isinstance(node, ast.Attribute) and node.attr == name)
+
+
 def _frozen_dataclasses(tree: object) -> list[Any]:
+    """The classes decorated @dataclass(frozen=True, ...) with only _PLAIN_OPTIONS, no bases and a body of lines."""
     import ast
 
     found = []
     for node in ast.walk(tree):  # type: ignore[arg-type]
-        if not isinstance(node, ast.ClassDef):
+        if not isinstance(node, ast.ClassDef) or node.bases or node.keywords or node.body[0].lineno == node.lineno:
             continue
         for decorator in node.decorator_list:
-            if (
-                isinstance(decorator, ast.Call)
-                and isinstance(decorator.func, ast.Name)
-                and decorator.func.id == "dataclass"
-                and any(k.arg == "frozen" and isinstance(k.value, ast.Constant) and k.value.value is True
-                        for k in decorator.keywords)
-            ):  # fmt: skip
+            if not (isinstance(decorator, ast.Call) and _named(decorator.func, "dataclass")) or decorator.args:
+                continue
+            options = {k.arg: k.value for k in decorator.keywords}
+            frozen = options.get("frozen")
+            if set(options) <= _PLAIN_OPTIONS and isinstance(frozen, ast.Constant) and frozen.value is True:
                 found.append(node)
     return found
 
@@ -144,28 +157,33 @@ def _init_source(source: str, cls: Any) -> list[str] | None:
     """The lines of the class's `__init__`, or None when it cannot be written exactly (see native_inits)."""
     import ast
 
+    bound = {t.id for s in cls.body if isinstance(s, ast.Assign | ast.AnnAssign)
+             for t in (s.targets if isinstance(s, ast.Assign) else [s.target]) if isinstance(t, ast.Name)}  # fmt: skip
+    bound |= {s.name for s in cls.body if isinstance(s, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef)}
+    if {"__init__", "__post_init__"} & bound:
+        return None
     params, body = ["self"], []
     for statement in cls.body:
-        if isinstance(statement, ast.FunctionDef) and statement.name in ("__init__", "__post_init__"):
-            return None
         if not isinstance(statement, ast.AnnAssign):
             continue
         if not isinstance(statement.target, ast.Name):
             return None
         name, annotation = statement.target.id, ast.get_source_segment(source, statement.annotation) or ""
-        if "ClassVar" in annotation or "InitVar" in annotation or "KW_ONLY" in annotation:
+        if any(word in annotation for word in ("ClassVar", "InitVar", "KW_ONLY")):
             return None
         value = statement.value
-        if isinstance(value, ast.Call) and isinstance(value.func, ast.Name) and value.func.id == "field":
+        if value is not None and {n.id for n in ast.walk(value) if isinstance(n, ast.Name)} & bound:
+            return None  # evaluated at the end of the class body, it could name something else than at the field
+        if isinstance(value, ast.Call) and _named(value.func, "field"):
             keywords = {k.arg: k.value for k in value.keywords}
             if value.args or set(keywords) - {"default", "default_factory"}:
                 return None
             if "default_factory" in keywords:
-                if "None" in annotation:
+                if any(word in annotation for word in ("None", "Optional", "Any")):
                     return None  # None already means something for this field
                 factory = ast.get_source_segment(source, keywords["default_factory"])
                 params.append(f"{name}: {annotation} | None = None")
-                body.append(f"self.{name} = {factory}() if {name} is None else {name}  # type: ignore")
+                body.append(f"self.{name} = ({factory})() if {name} is None else {name}  # type: ignore")
                 continue
             value = keywords.get("default")
         default = "" if value is None else f" = {ast.get_source_segment(source, value)}"
@@ -319,8 +337,11 @@ BOOTSTRAP = (
 """`-c BOOTSTRAP BUILD MODULE ARGS...` runs MODULE with BUILD first on sys.path, even under -E (no PYTHONPATH)."""
 
 
-def child_command(build: Path | None, module: str = "formation.deploy.cli") -> tuple[str, ...]:
+def child_command(
+    build: Path | None, module: str = "formation.deploy.cli", environment: bool = False
+) -> tuple[str, ...]:
     """How a launcher starts a child: `python -E -P` (no PYTHONPATH, no current directory on sys.path) running
-    `module` from the installed package, or with the compiled `build` first on its path."""
-    isolated = (sys.executable, "-E", "-P")
+    `module` from the installed package, or with the compiled `build` first on its path. With `environment` the
+    PYTHON* variables apply (`-P` only): a command restarting itself on a build keeps the user's settings."""
+    isolated = (sys.executable, "-P") if environment else (sys.executable, "-E", "-P")
     return (*isolated, "-m", module) if build is None else (*isolated, "-c", BOOTSTRAP, str(build), module)

@@ -7,6 +7,7 @@ import json
 import os
 import random
 import signal
+import struct
 import time
 import tracemalloc
 from pathlib import Path
@@ -197,6 +198,42 @@ def test_the_chunk_walk_reads_what_mcaps_stream_reader_reads_whole_or_cut(
     damaged = data[: header_end + 1] + (2**62).to_bytes(8, "little") + data[header_end + 9 :]
     cut.write_bytes(damaged)
     assert our_records(cut) == library_records(cut) == ([], [])
+
+
+def first_message_length_offset(data: bytes, chunk_number: int) -> int:
+    """Where, in an uncompressed log, the length field of the first message of the n-th chunk is (MCAP spec)."""
+    offset, chunks = 8, 0
+    while True:
+        opcode, length = struct.unpack_from("<BQ", data, offset)
+        if opcode == 0x06:
+            chunks += 1
+            if chunks == chunk_number:
+                (compression_length,) = struct.unpack_from("<I", data, offset + 9 + 28)
+                inner = offset + 9 + 32 + compression_length + 8
+                while data[inner] != 0x05:
+                    inner += 9 + struct.unpack_from("<Q", data, inner + 1)[0]
+                return inner + 1
+        offset += 9 + length
+
+
+@pytest.mark.parametrize("length", [5, 10**9])
+def test_a_damaged_record_inside_a_chunk_ends_that_chunk_not_the_read(tmp_path: Path, length: int) -> None:
+    whole = tmp_path / "whole.mcap"
+    mixed_log(whole, CompressionType.NONE, chunked=True)
+    data = bytearray(whole.read_bytes())
+    at = first_message_length_offset(bytes(data), 3)
+    data[at : at + 8] = length.to_bytes(8, "little")
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    records = LogRecords(damaged)
+    ours = [(c.topic, *rest) for c, *rest in records.raw()]
+    library = [m[1:] for m in library_records(whole)[0]]
+    lost = [m for m in library if m not in ours]
+    assert records.damaged == 1 and records.complete
+    assert ours == [m for m in library if m not in lost]  # the same order, only what the damaged chunk held
+    assert 0 < len(lost) < 100 and ours[-1] == library[-1]  # one chunk's messages (4 KB chunks), then on to the end
+    log = read_run(damaged)
+    assert log.damaged_chunks == 1
 
 
 @pytest.mark.parametrize("fraction", [0.2, 0.5, 0.77, 0.999])

@@ -93,6 +93,67 @@ def test_each_frozen_dataclass_of_the_core_gets_an_init_with_the_dataclass_param
     assert written >= 25  # every frozen dataclass of the core: none has a field the transform cannot write
 
 
+UNUSUAL = """
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+inf = 1.0
+
+@dataclass(frozen=True, init=False)
+class NoInit:
+    x: int = 0
+
+@dataclass(frozen=True, kw_only=True)
+class KeywordOnly:
+    x: int = 0
+    y: int
+
+@dataclass(frozen=True)
+class Base:
+    x: int = 0
+
+@dataclass(frozen=True)
+class Derived(Base):
+    y: int = 0
+
+@dataclass(frozen=True)
+class ModuleField:
+    x: int = dataclasses.field(default=0, repr=False)
+
+@dataclass(frozen=True)
+class OptionalFactory:
+    x: Optional[list[int]] = field(default_factory=list)
+
+@dataclass(frozen=True)
+class Shadowed:
+    x: float = inf
+
+    @property
+    def inf(self) -> float:
+        return 2.0
+
+@dataclass(frozen=True)
+class OneLine: x: int = 0
+
+@dataclass(frozen=True)
+class Lambda:
+    x: list[int] = field(default_factory=lambda: [1])
+"""
+
+
+def test_native_inits_leaves_every_unusual_class_alone_and_parenthesizes_a_lambda_factory() -> None:
+    rewritten = ast.parse(native_inits(UNUSUAL))
+    with_init = {
+        node.name
+        for node in ast.walk(rewritten)
+        if isinstance(node, ast.ClassDef)
+        and any(isinstance(f, ast.FunctionDef) and f.name == "__init__" for f in node.body)
+    }
+    assert with_init == {"Base", "Lambda"}
+    assert "self.x = (lambda: [1])() if x is None else x" in native_inits(UNUSUAL)
+
+
 def _complete(folder: Path, last_used: float) -> Path:
     folder.mkdir()
     (folder / DONE).write_text("")

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import msgpack
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -406,7 +407,11 @@ class LogRecords:
             try:
                 for opcode, body in _file_records(stream):
                     if opcode == Opcode.CHUNK:
-                        chunk, size = get_chunk_data_stream(_parse(Chunk, body))  # the library's decompression
+                        try:
+                            chunk, size = get_chunk_data_stream(_parse(Chunk, body))  # the library's decompression
+                        except _UNREADABLE_CHUNK:  # corrupt compressed data, or a compression mcap cannot read
+                            self.damaged += 1
+                            continue
                         records = chunk.read(size)
                     elif opcode in _OTHERS:
                         self.others.append(_parse(_OTHERS[opcode], body))
@@ -421,6 +426,9 @@ class LogRecords:
 
 _RECORD_HEAD = struct.Struct("<BQ")
 """Every record's opcode and length (MCAP spec); its body follows."""
+_UNREADABLE_CHUNK = (zstandard.ZstdError, RuntimeError, McapError, EOFError, ValueError, struct.error)
+"""What reading a whole chunk record raises when it is damaged: zstd's and lz4's (RuntimeError) decompression
+errors, mcap's unsupported compression, a header that runs past the record."""
 _MESSAGE_FIELDS = struct.Struct("<HIQQ")
 """A Message record's fixed fields: channel id, sequence, log time, publish time; its data follows."""
 _OTHERS: dict[int, type[Metadata | Attachment]] = {Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment}

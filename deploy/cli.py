@@ -340,7 +340,7 @@ def format_analysis(doc: dict[str, Any]) -> str:
         f"log {doc['log']['path']}: {doc['log']['messages']} messages, "
         f"{'complete' if doc['log']['complete'] else 'UNFINISHED'}, {doc['log']['invalid']} invalid"
         + (
-            f", {doc['log']['damaged_chunks']} damaged chunks (their rest skipped)"
+            f", {doc['log']['damaged_chunks']} damaged chunks (their messages from the damage on are lost)"
             if doc["log"]["damaged_chunks"]
             else ""
         ),

@@ -200,20 +200,40 @@ def test_the_chunk_walk_reads_what_mcaps_stream_reader_reads_whole_or_cut(
     assert our_records(cut) == library_records(cut) == ([], [])
 
 
-def first_message_length_offset(data: bytes, chunk_number: int) -> int:
-    """Where, in an uncompressed log, the length field of the first message of the n-th chunk is (MCAP spec)."""
+def chunk_offset(data: bytes, chunk_number: int) -> int:
+    """Where the n-th chunk record of a log starts (MCAP spec: opcode, length, then the body)."""
     offset, chunks = 8, 0
     while True:
         opcode, length = struct.unpack_from("<BQ", data, offset)
         if opcode == 0x06:
             chunks += 1
             if chunks == chunk_number:
-                (compression_length,) = struct.unpack_from("<I", data, offset + 9 + 28)
-                inner = offset + 9 + 32 + compression_length + 8
-                while data[inner] != 0x05:
-                    inner += 9 + struct.unpack_from("<Q", data, inner + 1)[0]
-                return inner + 1
+                return offset
         offset += 9 + length
+
+
+def first_message_length_offset(data: bytes, chunk_number: int) -> int:
+    """Where, in an uncompressed log, the length field of the first message of the n-th chunk is."""
+    offset = chunk_offset(data, chunk_number)
+    (compression_length,) = struct.unpack_from("<I", data, offset + 9 + 28)
+    inner = offset + 9 + 32 + compression_length + 8
+    while data[inner] != 0x05:
+        inner += 9 + struct.unpack_from("<Q", data, inner + 1)[0]
+    return inner + 1
+
+
+def test_a_chunk_that_does_not_decompress_is_skipped_and_counted(tmp_path: Path) -> None:
+    whole = tmp_path / "whole.mcap"
+    mixed_log(whole, CompressionType.ZSTD, chunked=True)
+    data = bytearray(whole.read_bytes())
+    frame = chunk_offset(bytes(data), 3) + 9 + 32 + len("zstd") + 8  # its compressed records: a zstd frame
+    data[frame : frame + 8] = b"\xff" * 8  # no longer a frame
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    records = LogRecords(damaged)
+    ours = [(c.topic, *rest) for c, *rest in records.raw()]
+    library = [m[1:] for m in library_records(whole)[0]]
+    assert records.damaged == 1 and 0 < len(library) - len(ours) < 100 and ours[-1] == library[-1]
 
 
 @pytest.mark.parametrize("length", [5, 10**9])

@@ -373,8 +373,8 @@ class LogRecords:
     channel) and meanwhile gathers the metadata and attachment records into `others`; iterating the object
     gives both, messages first; `raw()` yields the same messages as plain tuples, for a reader that needs only
     their fields. Every log is read in file order, one chunk at a time, an unfinished one up to its first
-    incomplete record; `complete` says whether the file was finished, and `damaged` how many chunks held a
-    record that did not fit (their rest is skipped), once reading has begun."""
+    incomplete record; `complete` says whether the file was finished, once reading has begun, and `damaged` how
+    many chunks did not decompress (skipped) or held a record that did not fit (their rest skipped)."""
 
     path: Path
     complete: bool = field(init=False, default=False)

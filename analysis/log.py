@@ -27,8 +27,7 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.reader import make_reader
-from mcap.records import Attachment, Chunk, Message, MessageIndex, Metadata, Schema
+from mcap.records import Attachment, Chunk, Footer, Message, MessageIndex, Metadata, Schema
 from mcap.records import Channel as ChannelRecord
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -352,15 +351,6 @@ class RunLog:
     segments: int = 1
 
 
-def _finished(stream: IO[bytes]) -> bool:
-    """Whether the file was finished (footer and summary written); False for a file without a summary or too
-    short to hold a footer."""
-    try:
-        return make_reader(stream).get_summary() is not None
-    except (*_TRUNCATED, OSError):  # a file shorter than a footer cannot even seek to where it would be
-        return False
-
-
 Message3 = tuple[Schema | None, ChannelRecord, Message]
 Record = Message3 | Metadata | Attachment
 RawMessage = tuple[ChannelRecord, int, int, int, bytes]
@@ -373,8 +363,9 @@ class LogRecords:
     channel) and meanwhile gathers the metadata and attachment records into `others`; iterating the object
     gives both, messages first; `raw()` yields the same messages as plain tuples, for a reader that needs only
     their fields. Every log is read in file order, one chunk at a time, an unfinished one up to its first
-    incomplete record; `complete` says whether the file was finished, once reading has begun, and `damaged` how
-    many chunks did not decompress (skipped) or held a record that did not fit (their rest skipped)."""
+    incomplete record. Once reading has ended, `complete` says whether the file was finished (it ends with a
+    footer that points at a summary, and the closing magic), and `damaged` how many chunks did not decompress
+    (skipped) or held a record that did not fit (their rest skipped)."""
 
     path: Path
     complete: bool = field(init=False, default=False)
@@ -397,10 +388,8 @@ class LogRecords:
         return self._read({})
 
     def _read(self, schemas: dict[int, Schema]) -> Iterator[RawMessage]:
-        self.others, self.damaged = [], 0
+        self.others, self.damaged, self.complete = [], 0, False
         with open(self.path, "rb") as stream:
-            self.complete = _finished(stream)
-            stream.seek(0)
             # Not mcap's seeking reader: asked for file order, it decompresses every chunk before it yields the
             # first message, so reading held the whole log (190 MB for a 15 MB grid100 log; this, 21 MB).
             channels: dict[int, ChannelRecord] = {}
@@ -415,6 +404,9 @@ class LogRecords:
                         records = chunk.read(size)
                     elif opcode in _OTHERS:
                         self.others.append(_parse(_OTHERS[opcode], body))
+                        continue
+                    elif opcode == Opcode.FOOTER:  # finished: its writer wrote the summary, the footer, the magic
+                        self.complete = _parse(Footer, body).summary_start != 0
                         continue
                     else:  # a message, channel or schema outside any chunk is walked as a chunk of one
                         records = _RECORD_HEAD.pack(opcode, len(body)) + body
@@ -437,8 +429,8 @@ _READ = {Opcode.CHUNK, Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, *_OTHERS}
 
 
 def _file_records(stream: IO[bytes]) -> Iterator[tuple[int, bytes]]:
-    """(opcode, body) of each top-level record in _READ after the magic, up to the footer or the first record the
-    file does not hold whole (an unfinished log)."""
+    """(opcode, body) of each top-level record in _READ after the magic, then of the footer if the file ends with it
+    and the closing magic; up to the first record the file does not hold whole (an unfinished log)."""
     size = os.fstat(stream.fileno()).st_size
     position = stream.seek(len(MAGIC))
     head = _RECORD_HEAD.size
@@ -453,6 +445,9 @@ def _file_records(stream: IO[bytes]) -> Iterator[tuple[int, bytes]]:
         if opcode in _READ:
             yield opcode, stream.read(length)
         elif opcode == Opcode.FOOTER:
+            body = stream.read(length)
+            if position + len(MAGIC) == size and stream.read(len(MAGIC)) == MAGIC:
+                yield opcode, body
             return
         else:
             stream.seek(length, os.SEEK_CUR)

@@ -141,6 +141,22 @@ def library_records(path: Path) -> tuple[list[tuple[object, ...]], list[object]]
     return messages, others
 
 
+def library_finished(path: Path) -> bool:
+    """mcap's own answer to "was this file finished": its seeking reader finds a summary through the footer."""
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_summary() is not None
+    except Exception:  # the library has many ways of saying "not a finished file"
+        return False
+
+
+def read_complete(path: Path) -> bool:
+    records = LogRecords(path)
+    for _ in records.raw():
+        pass
+    return records.complete
+
+
 def our_records(path: Path) -> tuple[list[tuple[object, ...]], list[object]]:
     records = LogRecords(path)
     messages = [
@@ -149,6 +165,7 @@ def our_records(path: Path) -> tuple[list[tuple[object, ...]], list[object]]:
     ]
     raw = LogRecords(path)
     assert [(c.topic, *rest) for c, *rest in raw.raw()] == [m[1:] for m in messages]
+    assert records.complete == raw.complete
     return messages, records.others
 
 
@@ -188,16 +205,19 @@ def test_the_chunk_walk_reads_what_mcaps_stream_reader_reads_whole_or_cut(
     mixed_log(whole, compression, chunked)
     expected = library_records(whole)
     assert len(expected[0]) == 3000 and len(expected[1]) == 4
+    assert read_complete(whole) and library_finished(whole)
     assert our_records(whole) == expected
     data, cut = whole.read_bytes(), tmp_path / "cut.mcap"
     for end in sorted({*random.Random(3).sample(range(9, len(data)), 60), len(data) - 1}):
         cut.write_bytes(data[:end])
         assert our_records(cut) == library_records(cut), f"cut at {end} of {len(data)} bytes"
+        assert read_complete(cut) == library_finished(cut), f"cut at {end} of {len(data)} bytes"
     # A damaged length (the first record after the header claims 2**62 bytes) ends the read, allocating nothing.
     header_end = 8 + 9 + int.from_bytes(data[9:17], "little")
     damaged = data[: header_end + 1] + (2**62).to_bytes(8, "little") + data[header_end + 9 :]
     cut.write_bytes(damaged)
     assert our_records(cut) == library_records(cut) == ([], [])
+    assert not read_complete(cut) and library_finished(cut)  # finished, but not readable to its footer: not complete
 
 
 def chunk_offset(data: bytes, chunk_number: int) -> int:

@@ -49,7 +49,7 @@ FLUSH_INTERVAL = 0.5
 
 
 _TRUNCATED = (McapError, EOFError, ValueError, KeyError, AssertionError, struct.error)
-"""What the mcap readers raise on a file that ends early (its writer was killed or it was cut)."""
+"""What mcap's record parsers (and struct) raise on a record cut short or damaged: reading stops there."""
 
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -58,8 +58,12 @@ MAGIC = b"\x89MCAP0\r\n"
 
 Append = Callable[[int, int, bytes, int, int], None]
 """Writes one message record: channel id, log time, data, publish time, sequence."""
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-"""A Message record up to its data (MCAP spec): opcode, record length, channel id, sequence, log and publish time."""
+_RECORD_HEAD = struct.Struct("<BQ")
+"""Every record's opcode and length (MCAP spec); its body follows."""
+_MESSAGE_FIELDS = struct.Struct("<HIQQ")
+"""A Message record's fixed fields: channel id, sequence, log time, publish time; its data follows."""
+_MESSAGE_HEAD = struct.Struct(_RECORD_HEAD.format + _MESSAGE_FIELDS.format.lstrip("<"))
+"""A Message record up to its data, as the writer packs it in one call."""
 
 
 def _stock_appender(writer: Writer) -> Append:
@@ -83,7 +87,7 @@ def _fast_appender(writer: Writer) -> Append:
     chunk_size: int = getattr(writer, "_Writer__chunk_size")  # noqa: B009
     finalize: Callable[[], None] = getattr(writer, "_Writer__finalize_chunk")  # noqa: B009
     records, indices, counts = chunk.record_writer, chunk.message_indices, stats.channel_message_counts
-    pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_HEAD.size - 9, int(Opcode.MESSAGE)
+    pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_FIELDS.size, int(Opcode.MESSAGE)
 
     def append(channel: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
         buffer = records._buffer  # a new BytesIO after every chunk
@@ -335,7 +339,7 @@ class RunLog:
     complete: bool
     invalid: int = 0
     damaged_chunks: int = 0
-    """Chunks that held a record that did not fit in them: the rest of each was skipped (`LogRecords.damaged`)."""
+    """Chunks that did not decompress or held a record that did not fit in them (`LogRecords.damaged`)."""
     stats: dict[str, Any] | None = None
     """The world's `world/stats` sample: clock, wall time, latency, missed ticks."""
     events: list[Event] = field(default_factory=list)
@@ -416,13 +420,9 @@ class LogRecords:
                 return
 
 
-_RECORD_HEAD = struct.Struct("<BQ")
-"""Every record's opcode and length (MCAP spec); its body follows."""
-_UNREADABLE_CHUNK = (zstandard.ZstdError, RuntimeError, McapError, EOFError, ValueError, struct.error)
+_UNREADABLE_CHUNK = (zstandard.ZstdError, RuntimeError, *_TRUNCATED)
 """What reading a whole chunk record raises when it is damaged: zstd's and lz4's (RuntimeError) decompression
-errors, mcap's unsupported compression, a header that runs past the record."""
-_MESSAGE_FIELDS = struct.Struct("<HIQQ")
-"""A Message record's fixed fields: channel id, sequence, log time, publish time; its data follows."""
+errors, and what a damaged record raises (mcap's unsupported compression, a header that runs past the record)."""
 _OTHERS: dict[int, type[Metadata | Attachment]] = {Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment}
 _READ = {Opcode.CHUNK, Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, *_OTHERS}
 """The top-level records a reader needs: the indexes and statistics (a tenth of the records) are skipped unread."""

@@ -500,7 +500,7 @@ def _cmd_certs(args: argparse.Namespace) -> int:
 def _cmd_scenario(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml
     from formation.deploy.scenario import scenario_from_text
 
     if args.robots < 2:
@@ -514,9 +514,14 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
         assign=args.assign,
     )  # fmt: skip
     text = scenario_toml(spec)
-    scenario_from_text(text, args.out, Path(args.out).stem)  # what is written must load
+    written = scenario_from_text(text, args.out, Path(args.out).stem)  # what is written must load
     Path(args.out).write_text(text)
     print(f"scenario: {args.out}: {args.robots} robots in a {args.shape}, {args.spacing:g} m apart")
+    if unlinked := out_of_reach(written):
+        print(
+            f"scenario: {args.out}: note: {', '.join(unlinked)} start with no chain of neighbours within "
+            f"{args.range:g} m linking them to the leader: they hold where they stand until a robot comes in range"
+        )
     return 0
 
 

@@ -31,6 +31,8 @@ if TYPE_CHECKING:
 SHAPES = ("column", "line", "wedge", "grid", "circle")
 START_MARGIN = 1.0
 """Metres beyond 2(D + d) between any two start positions."""
+BOX_ROOM = 2.0
+"""Squares of side 2(D + d) + START_MARGIN per follower that a start box must hold at least."""
 START_PAD = 20.0
 """Metres added on every side of a scenario's start and slot positions to make the box of random starts."""
 
@@ -126,12 +128,16 @@ def start_poses(spec: FleetSpec, offsets: Sequence[tuple[float, float]]) -> list
     points = slot_points(offsets)
     xs, ys = [p[0] for p in points] + [0.0], [p[1] for p in points] + [0.0]
     cx, cy = (max(xs) + min(xs)) / 2.0, (max(ys) + min(ys)) / 2.0
+    gap = spec.body.unsafe_distance + START_MARGIN
     if spec.scatter is None:
         width, height = max(xs) - min(xs) + 2 * spec.spacing, max(ys) - min(ys) + 2 * spec.spacing
+        if width * height < BOX_ROOM * len(offsets) * gap * gap:
+            # A tight shape's own box cannot hold its starts apart: grown, in proportion, to twice the room.
+            grow = math.sqrt(2.0 * BOX_ROOM * len(offsets) * gap * gap / (width * height))
+            width, height = width * grow, height * grow
     else:
         width, height = spec.scatter
-    gap = spec.body.unsafe_distance + START_MARGIN
-    if width * height < 2.0 * len(offsets) * gap * gap:
+    if width * height < BOX_ROOM * len(offsets) * gap * gap:
         raise ScenarioError(
             "--scatter", "W H", f"a {width:g} x {height:g} m box is too small for {len(offsets)} robots {gap:g} m apart"
         )
@@ -172,6 +178,21 @@ def start_box(scenario: Scenario, pad: float = START_PAD) -> tuple[float, float,
     points += [slot_point(x, y, c, s, *f.offset) for f in scenario.followers]
     xs, ys = [p[0] for p in points], [p[1] for p in points]
     return min(xs) - pad, max(xs) + pad, min(ys) - pad, max(ys) + pad
+
+
+def out_of_reach(scenario: Scenario) -> list[str]:
+    """The robots that no chain of neighbours within the communication range links to the leader at the start:
+    nothing tells them where the reference is, so they hold where they stand until a robot comes within range."""
+    reach = scenario.channel.range
+    linked = {scenario.leader.id}
+    frontier = [scenario.leader]
+    while frontier:
+        at = frontier.pop()
+        for r in scenario.robots:
+            if r.id not in linked and math.dist(at.pose[:2], r.pose[:2]) <= reach:
+                linked.add(r.id)
+                frontier.append(r)
+    return [r.id for r in scenario.robots if r.id not in linked]
 
 
 def random_starts(
@@ -239,6 +260,13 @@ def _vector(values: Sequence[float]) -> str:
 def scenario_toml(spec: FleetSpec) -> str:
     """The scenario file's text: every section written out, so that the file says what the run does."""
     offsets = slots(spec.shape, spec.robots - 1, spec.spacing)
+    points = [(0.0, 0.0), *slot_points(offsets)]
+    closest = min(math.dist(p, q) for i, p in enumerate(points) for q in points[:i])
+    if spec.body.unsafe(closest):
+        raise ScenarioError(
+            "--spacing", "S", f"slots {closest:g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
+            "a formation whose pairs are unsafe can never settle",
+        )  # fmt: skip
     poses = start_poses(spec, offsets)
     if spec.assign == "nearest":
         points = slot_points(offsets)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
+from formation.agents.geometry import slot_point
 from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
 from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
@@ -370,6 +371,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
 
     robots = _robots(top, source)
     _no_overlap(robots, body, source)
+    _formation_is_safe(robots, body, source)
     _within_limits(robots, limits, source)
     _sampled_loops_converge(run.dt, vss, orientation, ll, fl, source)
     ids = {r.id for r in robots}
@@ -491,6 +493,21 @@ def _no_overlap(robots: Sequence[RobotSpec], body: Body, source: str) -> None:
                 f"robots[{b.id}].pose",
                 f"starts {rho:.3f} m from {a.id}: the bodies overlap (closer than 2D = {body.contact_distance:g} m)",
             )
+
+
+def _formation_is_safe(robots: Sequence[RobotSpec], body: Body, source: str) -> None:
+    """Two slots within 2(D + d) of each other (or of the leader) make a pair that is unsafe by (9) in
+    formation: the reactive modes would hold it apart for ever, and the formation could never settle."""
+    slots = [(r, slot_point(0.0, 0.0, 1.0, 0.0, *r.offset)) for r in robots]  # the leader's offset is (0, 0)
+    for (a, pa), (b, pb) in itertools.combinations(slots, 2):
+        rho = math.dist(pa, pb)
+        if body.unsafe(rho):
+            moved = b if b.role == "follower" else a
+            other = a if moved is b else b
+            raise ScenarioError(
+                source, f"robots[{moved.id}].offset", f"puts its slot {rho:.3f} m from {other.id}'s, within "
+                f"2(D + d) = {body.unsafe_distance:g} m: a pair unsafe in formation can never settle",
+            )  # fmt: skip
 
 
 def _within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> None:

@@ -8,8 +8,17 @@ from pathlib import Path
 
 import pytest
 
-from formation.deploy.generate import SHAPES, FleetSpec, least_cost_assignment, scenario_toml, slot_points, slots
-from formation.deploy.scenario import load_scenario, scenario_from_text
+from formation.deploy.generate import (
+    SHAPES,
+    FleetSpec,
+    least_cost_assignment,
+    out_of_reach,
+    scenario_toml,
+    slot_points,
+    slots,
+)
+from formation.deploy.scenario import bundled, load_scenario, scenario_from_text
+from formation.protocol.errors import ScenarioError
 from tests.conftest import Cli
 
 
@@ -73,3 +82,35 @@ def test_the_command_writes_a_file_that_simulate_runs(cli: Cli, tmp_path: Path) 
     bad = cli("scenario", "--shape", "grid", "--robots", "9", "--spacing", "20", "--scatter", "10", "10",
               "--out", str(tmp_path / "x.toml"))  # fmt: skip
     assert bad.returncode == 2 and "too small" in bad.stderr and bad.stderr.count("\n") == 1
+    apart = cli("scenario", "--shape", "column", "--robots", "4", "--spacing", "20", "--range", "9.5",
+                "--out", str(tmp_path / "apart.toml"))  # fmt: skip
+    assert apart.returncode == 0 and "note: F1, F2, F3 start with no chain of neighbours within 9.5 m" in apart.stdout
+
+
+def test_a_spacing_that_makes_neighbours_unsafe_is_refused_naming_the_spacing() -> None:
+    with pytest.raises(ScenarioError) as info:
+        scenario_toml(FleetSpec("wedge", 5, 7.9))
+    message = str(info.value)
+    assert message.startswith("--spacing") and "7.9 m apart" in message and "2(D + d) = 8 m" in message
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_the_default_start_box_of_a_tight_shape_grows_to_hold_its_starts(shape: str) -> None:
+    # Eleven followers 8.5 m apart: the slots' extent plus two spacings is too small a box for starts 9 m apart.
+    spec = FleetSpec(shape, 12, 8.5, seed=2)
+    sc = scenario_from_text(scenario_toml(spec), "generated", shape)
+    for a, b in itertools.combinations(sc.robots, 2):
+        assert math.dist(a.pose[:2], b.pose[:2]) > sc.body.unsafe_distance
+    with pytest.raises(ScenarioError) as info:  # a box the user gave is never changed
+        scenario_toml(FleetSpec(shape, 12, 8.5, scatter=(30.0, 30.0)))
+    assert str(info.value).startswith("--scatter") and "too small" in str(info.value)
+
+
+def test_robots_with_no_chain_of_neighbours_in_range_to_the_leader_are_named() -> None:
+    # The column: F1 31.6 m from R, F2 52.2 m from R and 20.6 m from F1.
+    def unlinked(reach: float) -> list[str]:
+        return out_of_reach(load_scenario(bundled("column"), [f"channel.range={reach}"]))
+
+    assert unlinked(math.inf) == [] and unlinked(32.0) == []  # F2 hears R through F1
+    assert unlinked(31.0) == ["F1", "F2"]
+    assert unlinked(25.0) == ["F1", "F2"]  # F1-F2 in range, but neither reaches R

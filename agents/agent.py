@@ -332,8 +332,11 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         tracking = tracking_command(cfg, track, pose, reference, integral)
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
+        # The supervisor predicts with the motion the robot can make: a law's command beyond the motors' bounds
+        # would predict a closing rate that never happens, and hold a conflict for ever.
+        motion = cfg.limits.scale(*tracking) if cfg.limits.bounded else tracking
         sup_state, decision = decide(
-            cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, tracking, obs.t
+            cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t
         )
         mode, leaders, reason = decision.mode, decision.leader_ids, decision.reason
         v, omega = mode_command(cfg, decision, pose, tracking)

@@ -149,6 +149,14 @@ def _closing_rate(pose: Pose, vel: Vec2, peer: Peer) -> float:
     return (dx * vx + dy * vy) / rho
 
 
+def _segment_distance(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
+    """Distance from p to the segment a-b."""
+    ex, ey = bx - ax, by - ay
+    length2 = ex * ex + ey * ey
+    s = 0.0 if length2 == 0.0 else max(0.0, min(1.0, ((px - ax) * ex + (py - ay) * ey) / length2))
+    return math.hypot(ax + s * ex - px, ay + s * ey - py)
+
+
 def decide(
     params: SupervisorParams,
     state: SupervisorState,
@@ -175,6 +183,10 @@ def decide(
 
     # An avoidance mode is kept for at least min_dwell: a heading-dependent VR prediction must not chatter.
     dwelling = state.mode.startswith("ll_") and t - state.since < params.min_dwell
+    slot_x, slot_y = desired_slot(reference.x, reference.y, reference.theta, r, l)
+    # The slot moves with the reference: tracking it brings the robot no nearer the reference than the straight
+    # way to it does, however fast it starts (the lookahead's straight-line guess would run past the slot).
+    nearest_on_way = _segment_distance(reference.x, reference.y, x, y, slot_x, slot_y)
     # Conflicts: higher-ranked robots within the unsafe distance; lower-ranked ones yield to us.
     conflicts: list[tuple[float, Peer]] = []
     for peer in (reference, *peers):
@@ -192,10 +204,12 @@ def decide(
             continue
         # Predict with the motion the robot will really make: its tracking mode's command.
         closing = _closing_rate(pose, tracking_command, peer)
-        worst = min(0.0, closing)
+        ahead = rho + min(0.0, closing) * params.lookahead
+        if peer is reference:
+            ahead = max(ahead, nearest_on_way)
         # Release needs VR tracking to stay clear by release_margin over the lookahead: hysteresis.
-        keep = held and closing < 0.0 and rho + closing * params.lookahead <= unsafe + params.release_margin
-        if body.unsafe(rho + worst * params.lookahead) or keep:
+        keep = held and closing < 0.0 and ahead <= unsafe + params.release_margin
+        if body.unsafe(ahead) or keep:
             conflicts.append((rho, peer))
     conflicts.sort(key=lambda item: (item[0], item[1].id))
     # Only robots that are really within 2(D + d) make a second conflict: predicted or held ones alone
@@ -203,7 +217,6 @@ def decide(
     actual = [item for item in conflicts if body.unsafe(item[0])]
     conflict_ids = tuple(peer.id for _, peer in conflicts)
 
-    slot_x, slot_y = desired_slot(reference.x, reference.y, reference.theta, r, l)
     slot_distance = math.hypot(slot_x - x, slot_y - y)
     mode = tracking_mode(params, state.mode, e_theta, slot_distance)
     if not conflicts and state.mode != "ll_rear":

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formation.agents.agent import AgentState, agent_step, peers_now, remember
+from formation.deploy.scenario import bundled, load_scenario
 from formation.protocol.messages import MODES, Broadcast, Observation
 from formation.protocol.unicycle import arc_step
 from tests.conftest import scenario
@@ -155,3 +156,16 @@ def test_a_robot_without_progress_says_it_is_stuck_and_ranks_above_followers() -
         if stuck is None and out.broadcast.stuck:
             stuck = (t, [e for e in out.events if e.kind == "stuck"])
     assert stuck is not None and stuck[0] == pytest.approx(0.5 + 0.01, abs=0.011) and len(stuck[1]) == 1
+
+
+def test_the_supervisor_predicts_with_the_command_the_motors_allow() -> None:
+    # F2 12 m behind a standing F1, its slot 40 m ahead: feedback linearization asks 5.75 m/s, which would close
+    # 5.75 m in the 1 s lookahead (predicted unsafe); motors of 3 m/s close 3 m (predicted 9 m: safe).
+    R = Broadcast("R", 0, 0.0, 100.0, 0.0, 0.0, 2.5, 0.0, 0, "lead", lead=True)
+    F1 = Broadcast("F1", 0, 0.0, 42.0, 0.0, 0.0, 0.0, 0.0, 1, "vr")
+    modes = {}
+    for v_max in ("inf", "3.0"):
+        cfg = load_scenario(bundled("column"), [f"limits.v_max={v_max}"], controller="fl").agent_config("F2")
+        out = agent_step(cfg, AgentState(), Observation("F2", 1, 0.0, 30.0, 0.0, 0.0, (R, F1)))
+        modes[v_max] = out.command.mode
+    assert modes == {"inf": "ll_follower", "3.0": "vr"}

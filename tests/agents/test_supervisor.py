@@ -155,3 +155,21 @@ def test_ll_safe_needs_two_robots_really_within_the_unsafe_distance() -> None:
     state, decision = run(pose, (0.0, 15.0), [f1], cmd=(5.0, 0.0), params=BEYOND)
     assert state.conflicts == ("R", "F1")
     assert decision.mode == "ll_reference"
+
+
+def test_lookahead_at_the_reference_stops_at_the_slot() -> None:
+    # The slot 8.7 m behind R (just safe): 14 m behind R at 9 m/s, the straight-line guess would run 6.5 m in
+    # within 1 s, past the slot, but tracking the slot never brings the robot nearer R than the slot is.
+    offset = (0.0, 8.7)
+    state, decision = run((86.0, 0.0, 0.0), offset, cmd=(9.0, 0.0), params=BEYOND, priority=1)
+    assert decision.mode == "vr" and state.conflicts == ()
+    # Held in ll_reference at the same place, it is released the same way (after the dwell).
+    held = SupervisorState("ll_reference", ("R",), "", 0.0)
+    _, released = run((86.0, 0.0, 0.0), offset, state=held, cmd=(9.0, 0.0), params=BEYOND, priority=1, t=5.0)
+    assert released.mode == "vr"
+    # A way to the slot that passes the reference keeps the guess: from 12 m ahead, driving back through R.
+    _, through = run((112.0, 0.0, math.pi), offset, cmd=(9.0, 0.0), params=BEYOND, priority=1)
+    assert through.mode == "ll_reference"
+    # Nor does the slot excuse a robot already within 2(D + d).
+    _, inside = run((93.0, 0.0, 0.0), offset, cmd=(0.0, 0.0), params=BEYOND, priority=1)
+    assert inside.mode == "ll_reference"

@@ -245,3 +245,15 @@ def test_seeded_random_starts_of_nine_robots_are_contact_free(seed: int) -> None
     doc = simulate(sc).summary()
     assert doc["contacts"] == 0 and doc["min_separation"] >= sc.body.contact_distance + sc.safety.margin - 1e-6
     assert doc["saturated_ticks"] == 0
+
+
+def test_a_follower_whose_slot_is_just_safe_of_the_reference_settles_into_it() -> None:
+    # One follower 8.7 m behind the leader (2(D + d) = 8 m), feedback linearization, motors 7.3 m/s: the
+    # lookahead used to hold it in ll_reference 6 m short of its slot for the whole run.
+    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.scenario import scenario_from_text
+
+    spec = FleetSpec("column", 2, 8.7, seed=104, v_max=7.3, omega_max=1.23, lead_speed=2.79, duration=60.0)
+    result = simulate(scenario_from_text(scenario_toml(spec), "generated", "column2", controller="fl"))
+    doc = result.summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc["robots"]

@@ -1,0 +1,116 @@
+"""Fleets none of the bundled scenarios resemble: every shape, size, spacing, speed, limit, range and law
+drawn at random, each trial a scenario written by `formation scenario` and run in process.
+
+    python bench/generated.py [--trials 200] [--first-seed 0] [--jobs 2] [--set KEY=VALUE] [--fault SPEC] [--json OUT]
+
+Trial k draws, from a generator seeded by k: the shape (column, line, wedge, grid, circle), 2-12 robots, a
+spacing of 8.5-25 m (the generator refuses slots within 2(D + d) = 8 m), a lead speed of 0.5-4 m/s, v_max
+1.5-3 x the lead speed, omega_max 0.5-2 rad/s, an unlimited range (40 %) or 3-8 spacings, starts matched to
+slots by least cost (70 %) or as drawn, and FL followers in 30 % of the shapes whose slots all have l != 0
+(column, wedge, circle; FL VR tracking needs l != 0), VSS otherwise; 600 s each. A trial passes when it is
+contact-free (no pair ever closer than 2D) and converged (every follower within the tolerance of its slot
+at the end). A trial in which some robot starts with no chain of neighbours within range to the leader
+(`deploy.generate.out_of_reach`) is counted apart: nothing can tell that robot where the reference is. Every
+failure is printed with the commands that reproduce it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any
+
+import numpy as np
+
+SHAPES = ("column", "line", "wedge", "grid", "circle")
+FL_SHAPES = ("column", "wedge", "circle")
+"""The shapes whose every slot has l != 0."""
+
+
+def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
+    from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml
+    from formation.deploy.scenario import scenario_from_text
+    from formation.deploy.simulate import simulate
+
+    seed, overrides, faults = job
+    rng = np.random.default_rng(np.random.SeedSequence([2026, seed]))
+    shape = SHAPES[int(rng.integers(len(SHAPES)))]
+    robots = int(rng.integers(2, 13))
+    spacing = float(rng.uniform(8.5, 25.0))
+    lead = float(rng.uniform(0.5, 4.0))
+    v_max = float(rng.uniform(1.5, 3.0)) * lead
+    omega_max = float(rng.uniform(0.5, 2.0))
+    comm_range = math.inf if rng.random() < 0.4 else float(rng.uniform(3.0, 8.0)) * spacing
+    assign = "random" if rng.random() < 0.3 else "nearest"
+    controller = "fl" if rng.random() < 0.3 and shape in FL_SHAPES else "vss"
+    spec = FleetSpec(
+        shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=lead,
+        range=comm_range, duration=600.0, assign=assign,
+    )  # fmt: skip
+    scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)
+    result = simulate(scenario)
+    doc = result.summary()
+    return {
+        "seed": seed,
+        "command": f"formation scenario {spec.command}",
+        "controller": controller,
+        "robots": robots,
+        "out_of_reach": out_of_reach(scenario),
+        "contacts": doc["contacts"],
+        "converged": doc["converged"],
+        "min_separation": doc["min_separation"],
+        "max_speed": float(np.abs(result.commands[:, :, 0]).max()),
+        "v_max": v_max,
+        "off_slot": {rid: r["final_error"] for rid, r in doc["robots"].items() if r["final_error"] > 0.5},
+        "wall_time": result.wall_time,
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=200)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--set", action="append", default=[], help="scenario override for every trial")
+    parser.add_argument("--fault", action="append", default=[], help="channel fault for every trial")
+    parser.add_argument("--json", help="write every trial's result here")
+    args = parser.parse_args()
+    started = time.perf_counter()
+    jobs = [(seed, args.set, args.fault) for seed in range(args.first_seed, args.first_seed + args.trials)]
+    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
+        results = list(pool.map(trial, jobs))
+    for law in ("vss", "fl"):
+        rows = [r for r in results if r["controller"] == law]
+        if not rows:
+            continue
+        linked = [r for r in rows if not r["out_of_reach"]]
+        good = sum(r["contacts"] == 0 and r["converged"] for r in linked)
+        over = max(r["max_speed"] / r["v_max"] for r in rows)
+        print(
+            f"{law}: {len(rows)} trials, {len(rows) - len(linked)} with robots out of reach at the start; of the "
+            f"{len(linked)} others {good} contact-free and converged ({good / max(1, len(linked)):.1%}); "
+            f"contacts in {sum(r['contacts'] > 0 for r in rows)} of all; min separation "
+            f"{min(r['min_separation'] for r in rows):.2f} m; worst |v| / v_max {over:.3f}"
+        )
+    for r in results:
+        if r["contacts"] or not r["converged"]:
+            off = ", ".join(f"{k} {v:.1f} m" for k, v in sorted(r["off_slot"].items())[:6])
+            reach = f", out of reach at the start: {', '.join(r['out_of_reach'])}" if r["out_of_reach"] else ""
+            print(
+                f"  failed: {r['command']} --out t.toml && formation simulate t.toml --controller {r['controller']}: "
+                f"contacts {r['contacts']}, off slot: {off}{reach}"
+            )
+    print(f"({len(results)} trials in {time.perf_counter() - started:.0f} s on {args.jobs} processes)")
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump(results, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

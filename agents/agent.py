@@ -332,8 +332,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         tracking = tracking_command(cfg, track, pose, reference, integral)
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
-        # The supervisor predicts with the motion the robot can make: a law's command beyond the motors' bounds
-        # would predict a closing rate that never happens, and hold a conflict for ever.
+        # Predict with the motion the motors allow: a faster law command predicts closing that never happens.
         motion = cfg.limits.scale(*tracking) if cfg.limits.bounded else tracking
         sup_state, decision = decide(
             cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t

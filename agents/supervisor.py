@@ -172,8 +172,9 @@ def decide(
     """One supervisor step for a follower at time t. `peers` excludes the reference.
 
     `tracking_command` is what the law of the tracking mode (`tracking_mode`, from this state) would command
-    now; it predicts the robot's motion and decides whether a conflict is over (the robot may go back to
-    tracking only if that does not close in again).
+    now, within the motors' bounds; it predicts the robot's motion and decides whether a conflict is over (the
+    robot may go back to tracking only if that does not close in again). Against the reference the predicted
+    distance is never below that of the straight way to the slot (docs/reactive.md, rule 1).
     """
     r, l = offset
     body = params.body
@@ -184,8 +185,7 @@ def decide(
     # An avoidance mode is kept for at least min_dwell: a heading-dependent VR prediction must not chatter.
     dwelling = state.mode.startswith("ll_") and t - state.since < params.min_dwell
     slot_x, slot_y = desired_slot(reference.x, reference.y, reference.theta, r, l)
-    # The slot moves with the reference: tracking it brings the robot no nearer the reference than the straight
-    # way to it does, however fast it starts (the lookahead's straight-line guess would run past the slot).
+    # Tracking takes the robot along the way to its slot, which moves with the reference: no nearer it than that.
     nearest_on_way = _segment_distance(reference.x, reference.y, x, y, slot_x, slot_y)
     # Conflicts: higher-ranked robots within the unsafe distance; lower-ranked ones yield to us.
     conflicts: list[tuple[float, Peer]] = []

@@ -44,7 +44,9 @@ def scenario_from_log(log: RunLog, extra_overrides: tuple[str, ...] | list[str] 
     controller = log.run.get("controller") or None
     faults = json.loads(log.run.get("faults", "[]"))
     try:
-        return scenario_from_text(log.scenario_text, source, Path(source).stem, overrides, controller, faults)
+        return scenario_from_text(
+            log.scenario_text, source, Path(source).stem, overrides, controller, faults, check_formation=False
+        )
     except ScenarioError as exc:
         raise ScenarioError(f"{log.path} (scenario {source})", exc.key, exc.problem) from None
 

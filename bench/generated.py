@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-SHAPES = ("column", "line", "wedge", "grid", "circle")
+from formation.deploy.generate import SHAPES
+
 FL_SHAPES = ("column", "wedge", "circle")
 """The shapes whose every slot has l != 0."""
 

@@ -520,7 +520,8 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     if unlinked := out_of_reach(written):
         print(
             f"scenario: {args.out}: note: {', '.join(unlinked)} start with no chain of neighbours within "
-            f"{args.range:g} m linking them to the leader: they hold where they stand until a robot comes in range"
+            f"{args.range:g} m linking them to the leader: they hold where they stand until a linked robot "
+            "comes in range"
         )
     return 0
 

@@ -24,6 +24,7 @@ from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
 from formation.protocol.body import Body
 from formation.protocol.errors import ScenarioError
+from formation.protocol.spatial import within
 
 if TYPE_CHECKING:
     from formation.deploy.scenario import Scenario
@@ -83,7 +84,8 @@ class FleetSpec:
     robots: int
     spacing: float
     scatter: tuple[float, float] | None = None
-    """Width and height (m) of the start box, centred on the slots; None: the slots' extent plus 2 spacings."""
+    """Width and height (m) of the start box, centred on the slots; None: the slots' extent plus 2 spacings (grown
+    in proportion when that is too small to hold the starts)."""
     seed: int = 0
     v_max: float | None = None
     """None: twice the lead speed."""
@@ -182,17 +184,19 @@ def start_box(scenario: Scenario, pad: float = START_PAD) -> tuple[float, float,
 
 def out_of_reach(scenario: Scenario) -> list[str]:
     """The robots that no chain of neighbours within the communication range links to the leader at the start:
-    nothing tells them where the reference is, so they hold where they stand until a robot comes within range."""
-    reach = scenario.channel.range
-    linked = {scenario.leader.id}
-    frontier = [scenario.leader]
+    nothing tells them where the reference is, so they hold where they stand until a linked robot comes within
+    range. A chain counts however long it is, though a relayed state ages one tick per hop and is used only
+    while younger than max_age."""
+    robots = scenario.robots
+    near = within([r.pose for r in robots], scenario.channel.range)
+    leader = next(i for i, r in enumerate(robots) if r.role == "leader")
+    linked, frontier = {leader}, [leader]
     while frontier:
-        at = frontier.pop()
-        for r in scenario.robots:
-            if r.id not in linked and math.dist(at.pose[:2], r.pose[:2]) <= reach:
-                linked.add(r.id)
-                frontier.append(r)
-    return [r.id for r in scenario.robots if r.id not in linked]
+        for j in near[frontier.pop()]:
+            if j not in linked:
+                linked.add(j)
+                frontier.append(j)
+    return [r.id for i, r in enumerate(robots) if i not in linked]
 
 
 def random_starts(
@@ -259,12 +263,12 @@ def _vector(values: Sequence[float]) -> str:
 
 def scenario_toml(spec: FleetSpec) -> str:
     """The scenario file's text: every section written out, so that the file says what the run does."""
+    from formation.deploy.scenario import closest_unsafe_slots  # here: the command line's shapes stay light
+
     offsets = slots(spec.shape, spec.robots - 1, spec.spacing)
-    points = [(0.0, 0.0), *slot_points(offsets)]
-    closest = min(math.dist(p, q) for i, p in enumerate(points) for q in points[:i])
-    if spec.body.unsafe(closest):
+    if (pair := closest_unsafe_slots([(0.0, 0.0), *offsets], spec.body)) is not None:
         raise ScenarioError(
-            "--spacing", "S", f"slots {closest:g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
+            "--spacing", "S", f"slots {pair[2]:g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
             "a formation whose pairs are unsafe can never settle",
         )  # fmt: skip
     poses = start_poses(spec, offsets)

@@ -25,6 +25,7 @@ from formation.agents.supervisor import SupervisorParams
 from formation.protocol.body import Body, Limits
 from formation.protocol.errors import ScenarioError
 from formation.protocol.keys import ID_PATTERN, ID_RULE
+from formation.protocol.spatial import pairs_within
 from formation.protocol.tables import Table, describe_value, parse_value
 from formation.world.faults import Fault, fault_table, parse_plan
 from formation.world.model import ChannelParams, Perturbation, WorldConfig, WorldParams
@@ -205,8 +206,10 @@ def scenario_from_text(
     overrides: Sequence[str] = (),
     controller: str | None = None,
     faults: Sequence[str] = (),
+    check_formation: bool = True,
 ) -> Scenario:
-    """Parse, override and validate scenario TOML text (a file's, or the copy attached to a log)."""
+    """Parse, override and validate scenario TOML text (a file's, or the copy attached to a log). A log's copy
+    is read with `check_formation=False`: a run recorded before that rule existed stays readable."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -223,7 +226,7 @@ def scenario_from_text(
         for robot in doc.get("robots", []):
             if isinstance(robot, dict) and robot.get("role") == "follower":
                 robot["controller"] = controller
-    return scenario_from_document(doc, source, name)
+    return scenario_from_document(doc, source, name, check_formation)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -283,7 +286,7 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
     return params
 
 
-def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scenario:
+def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_formation: bool = True) -> Scenario:
     top = Table(source, "", doc)
     run_t = top.table("run")
     run = RunParams(
@@ -371,7 +374,8 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str) -> Scena
 
     robots = _robots(top, source)
     _no_overlap(robots, body, source)
-    _formation_is_safe(robots, body, source)
+    if check_formation:
+        _formation_is_safe(robots, body, source)
     _within_limits(robots, limits, source)
     _sampled_loops_converge(run.dt, vss, orientation, ll, fl, source)
     ids = {r.id for r in robots}
@@ -495,19 +499,28 @@ def _no_overlap(robots: Sequence[RobotSpec], body: Body, source: str) -> None:
             )
 
 
+def closest_unsafe_slots(offsets: Sequence[tuple[float, float]], body: Body) -> tuple[int, int, float] | None:
+    """The closest pair (i, j, distance) of slots within 2(D + d), indices into `offsets` (the leader's is (0, 0)):
+    a pair unsafe by (9) in formation, which the reactive modes would hold apart for ever. None if there is none."""
+    points = [slot_point(0.0, 0.0, 1.0, 0.0, r, l) for r, l in offsets]
+    unsafe = [(math.dist(points[i], points[j]), i, j) for i, j in pairs_within(points, body.unsafe_distance)]
+    if not unsafe:
+        return None
+    rho, i, j = min(unsafe)
+    return i, j, rho
+
+
 def _formation_is_safe(robots: Sequence[RobotSpec], body: Body, source: str) -> None:
-    """Two slots within 2(D + d) of each other (or of the leader) make a pair that is unsafe by (9) in
-    formation: the reactive modes would hold it apart for ever, and the formation could never settle."""
-    slots = [(r, slot_point(0.0, 0.0, 1.0, 0.0, *r.offset)) for r in robots]  # the leader's offset is (0, 0)
-    for (a, pa), (b, pb) in itertools.combinations(slots, 2):
-        rho = math.dist(pa, pb)
-        if body.unsafe(rho):
-            moved = b if b.role == "follower" else a
-            other = a if moved is b else b
-            raise ScenarioError(
-                source, f"robots[{moved.id}].offset", f"puts its slot {rho:.3f} m from {other.id}'s, within "
-                f"2(D + d) = {body.unsafe_distance:g} m: a pair unsafe in formation can never settle",
-            )  # fmt: skip
+    """A formation with a pair of slots unsafe by (9) could never settle."""
+    pair = closest_unsafe_slots([r.offset for r in robots], body)  # the leader's offset is (0, 0)
+    if pair is not None:
+        a, b, rho = robots[pair[0]], robots[pair[1]], pair[2]
+        moved, other = (b, a) if b.role == "follower" else (a, b)
+        where = other.id if other.role == "leader" else f"{other.id}'s"
+        raise ScenarioError(
+            source, f"robots[{moved.id}].offset", f"puts its slot {rho:.3f} m from {where}, within "
+            f"2(D + d) = {body.unsafe_distance:g} m: a pair unsafe in formation can never settle",
+        )  # fmt: skip
 
 
 def _within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> None:

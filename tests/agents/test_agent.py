@@ -159,7 +159,7 @@ def test_a_robot_without_progress_says_it_is_stuck_and_ranks_above_followers() -
 
 
 def test_the_supervisor_predicts_with_the_command_the_motors_allow() -> None:
-    # F2 12 m behind a standing F1, its slot 40 m ahead: feedback linearization asks 5.75 m/s, which would close
+    # F2 12 m behind a standing F1, its slot 55 m ahead: feedback linearization asks 5.75 m/s, which would close
     # 5.75 m in the 1 s lookahead (predicted unsafe); motors of 3 m/s close 3 m (predicted 9 m: safe).
     R = Broadcast("R", 0, 0.0, 100.0, 0.0, 0.0, 2.5, 0.0, 0, "lead", lead=True)
     F1 = Broadcast("F1", 0, 0.0, 42.0, 0.0, 0.0, 0.0, 0.0, 1, "vr")

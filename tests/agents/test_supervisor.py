@@ -170,6 +170,10 @@ def test_lookahead_at_the_reference_stops_at_the_slot() -> None:
     # A way to the slot that passes the reference keeps the guess: from 12 m ahead, driving back through R.
     _, through = run((112.0, 0.0, math.pi), offset, cmd=(9.0, 0.0), params=BEYOND, priority=1)
     assert through.mode == "ll_reference"
+    # Nor does another robot's nearness count from the way to the slot: only the reference carries the slot.
+    f1 = Peer("F1", 89.0, 9.0, 0.0, 0.0, 0.0, 1)  # 9 m from the way, 9.5 m away, closing at 2.8 m/s
+    _, follower = run((86.0, 0.0, 0.0), offset, [f1], cmd=(9.0, 0.0), params=BEYOND)
+    assert follower.mode == "ll_follower"
     # Nor does the slot excuse a robot already within 2(D + d).
     _, inside = run((93.0, 0.0, 0.0), offset, cmd=(0.0, 0.0), params=BEYOND, priority=1)
     assert inside.mode == "ll_reference"

@@ -309,3 +309,20 @@ def test_link_latency_is_measured_at_its_source_and_is_never_negative_under_load
     assert min(min(v) for v in latencies.values()) > 0.0
     links = analyze(log)["links"]
     assert all(0.0 < link["latency"]["p50"] <= link["latency"]["p99"] for link in links.values())
+
+
+def test_a_log_recorded_before_the_formation_rule_still_analyses(tmp_path: Path) -> None:
+    # Slots 7.5 m apart load no longer (docs/scenarios.md), but a run recorded with them stays readable.
+    from formation.deploy.scenario import load_scenario, scenario_from_text
+    from formation.protocol.errors import ScenarioError
+
+    overrides = ["run.duration=2", "robots.F2.offset=[0.0, 22.5]"]
+    with pytest.raises(ScenarioError):
+        load_scenario(COLUMN, overrides)
+    sc = scenario_from_text(Path(COLUMN).read_text(), COLUMN, "column", overrides, check_formation=False)
+    path = tmp_path / "old.mcap"
+    with LogWriter(path) as writer:
+        writer.attach("scenario.toml", Path(COLUMN).read_bytes())
+        writer.metadata("run", {"scenario_source": COLUMN, "overrides": json.dumps(overrides), "controller": ""})
+        simulate(sc, lambda key, data, t: writer.write(key, data, round(t * 1e9) + 1, round(t * 1e9)))
+    assert analyze(path)["ticks"] == sc.run.ticks

@@ -242,14 +242,14 @@ def test_a_step_too_long_for_a_boundary_layer_loop_is_rejected() -> None:
 
 
 def test_slots_unsafe_in_formation_are_rejected_with_the_pair_and_distance() -> None:
-    # The column's slots are (0, 30) and (0, 15): F1 at 15 m from R, F2 15 m behind F1.
+    # The column's slots: F1's (0, 30) is 30 m behind R, F2's (0, 15) 15 m behind R; 22.5 puts F2 7.5 m from F1.
     with pytest.raises(ScenarioError) as info:
         load_scenario(bundled("column"), ["robots.F2.offset=[0.0, 22.5]"])
     assert info.value.key == "robots[F2].offset"
     assert "7.500 m from F1's" in info.value.problem and "2(D + d) = 8 m" in info.value.problem
     with pytest.raises(ScenarioError) as info:
         load_scenario(bundled("column"), ["robots.F2.offset=[4.0, 6.0]"])  # 7.211 m from the leader
-    assert info.value.key == "robots[F2].offset" and "7.211 m from R's" in info.value.problem
+    assert info.value.key == "robots[F2].offset" and "7.211 m from R," in info.value.problem
     # Exactly 2(D + d) is unsafe by (9); just beyond it is safe by (8).
     with pytest.raises(ScenarioError):
         load_scenario(bundled("column"), ["robots.F2.offset=[0.0, 8.0]"])

@@ -502,16 +502,25 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
 
     from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml
     from formation.deploy.scenario import scenario_from_text
+    from formation.protocol.body import Body
 
     if args.robots < 2:
         raise ScenarioError("--robots", "N", f"needs at least 2 robots (a leader and a follower), got {args.robots}")
     if not args.spacing > 0:
         raise ScenarioError("--spacing", "S", f"must be > 0, got {args.spacing:g}")
     v_max, omega_max = args.limits if args.limits else (None, 1.0)
+    body = Body()
+    if args.body:
+        D, d, delta = args.body
+        if not (D > 0 and d >= 0 and delta >= 0):
+            raise ScenarioError("--body", "D d DELTA", f"needs D > 0, d >= 0, DELTA >= 0, got {D:g} {d:g} {delta:g}")
+        body = Body(D, d, delta)
+    if not args.tolerance > 0:
+        raise ScenarioError("--tolerance", "T", f"must be > 0, got {args.tolerance:g}")
     spec = FleetSpec(
         args.shape, args.robots, args.spacing, tuple(args.scatter) if args.scatter else None, args.seed,
-        v_max, omega_max, args.lead_speed, args.range, args.duration, args.dt, name=Path(args.out).stem,
-        assign=args.assign,
+        v_max, omega_max, args.lead_speed, args.range, args.duration, args.dt, body, name=Path(args.out).stem,
+        assign=args.assign, tolerance=args.tolerance,
     )  # fmt: skip
     text = scenario_toml(spec)
     written = scenario_from_text(text, args.out, Path(args.out).stem)  # what is written must load
@@ -699,6 +708,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--assign", choices=("nearest", "random"), default="nearest",
         help="starts to slots: least total squared distance (nearest), or as drawn (random)",
     )  # fmt: skip
+    gen.add_argument(
+        "--body", nargs=3, type=float, metavar=("D", "d", "DELTA"),
+        help="body radius, clearance and l-l margin (m; the paper's 3 1 0.3)",
+    )  # fmt: skip
+    gen.add_argument("--tolerance", type=float, default=0.5, help="converged within this of the slot (0.5 m)")
     gen.add_argument("--out", required=True, metavar="FILE.toml")
     gen.set_defaults(handler=_cmd_scenario)
 

@@ -100,6 +100,8 @@ class FleetSpec:
     """"nearest": starts matched to slots by least total squared distance; "random": as drawn."""
     approach: float = 10.0
     """Metres from its slot beyond which a follower approaches it castor first (docs/reactive.md)."""
+    tolerance: float = 0.5
+    """Metres from its slot within which a follower counts as converged."""
 
     @property
     def command(self) -> str:
@@ -122,6 +124,10 @@ class FleetSpec:
                 words.append(f"{flag} {value:g}")
         if self.assign != default.assign:
             words.append(f"--assign {self.assign}")
+        if self.body != default.body:
+            words.append(f"--body {self.body.D:g} {self.body.d:g} {self.body.delta:g}")
+        if self.tolerance != default.tolerance:
+            words.append(f"--tolerance {self.tolerance:g}")
         return " ".join(words)
 
 
@@ -268,7 +274,7 @@ def scenario_toml(spec: FleetSpec) -> str:
     offsets = slots(spec.shape, spec.robots - 1, spec.spacing)
     if (pair := closest_unsafe_slots([(0.0, 0.0), *offsets], spec.body)) is not None:
         raise ScenarioError(
-            "--spacing", "S", f"slots {pair[2]:g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
+            "--spacing", "S", f"slots {pair[2]:.4g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
             "a formation whose pairs are unsafe can never settle",
         )  # fmt: skip
     poses = start_poses(spec, offsets)
@@ -291,7 +297,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         f"duration = {spec.duration!r}",
         f"dt = {spec.dt!r}",
         f"seed = {spec.seed}",
-        "tolerance = 0.5",
+        f"tolerance = {spec.tolerance!r}",
         "",
         "[body]",
         f"D = {body.D!r}",

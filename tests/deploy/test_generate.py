@@ -85,6 +85,14 @@ def test_the_command_writes_a_file_that_simulate_runs(cli: Cli, tmp_path: Path) 
     apart = cli("scenario", "--shape", "column", "--robots", "4", "--spacing", "20", "--range", "9.5",
                 "--out", str(tmp_path / "apart.toml"))  # fmt: skip
     assert apart.returncode == 0 and "note: F1, F2, F3 start with no chain of neighbours within 9.5 m" in apart.stdout
+    small = tmp_path / "small.toml"
+    made = cli("scenario", "--shape", "column", "--robots", "3", "--spacing", "1", "--body", "0.15", "0.1", "0.05",
+               "--tolerance", "0.05", "--limits", "0.5", "2", "--lead-speed", "0.2", "--out", str(small))  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    assert load_scenario(small).body.D == 0.15 and "--body 0.15 0.1 0.05" in small.read_text().splitlines()[1]
+    flat = cli("scenario", "--shape", "column", "--robots", "3", "--spacing", "20", "--body", "0", "1", "0.3",
+               "--out", str(tmp_path / "y.toml"))  # fmt: skip
+    assert flat.returncode == 2 and "--body" in flat.stderr and flat.stderr.count("\n") == 1
 
 
 def test_a_spacing_that_makes_neighbours_unsafe_is_refused_naming_the_spacing() -> None:
@@ -114,3 +122,17 @@ def test_robots_with_no_chain_of_neighbours_in_range_to_the_leader_are_named() -
     assert unlinked(math.inf) == [] and unlinked(32.0) == []  # F2 hears R through F1
     assert unlinked(31.0) == ["F1", "F2"]
     assert unlinked(25.0) == ["F1", "F2"]  # F1-F2 in range, but neither reaches R
+
+
+def test_a_fleet_of_small_robots_is_written_to_its_own_scale_and_forms() -> None:
+    # Bodies of 0.15 m, slots 1.2 m apart, 0.2 m/s: the starts keep 2(D + d) + 1 m, the file its body and tolerance.
+    from formation.deploy.simulate import simulate
+    from formation.protocol.body import Body
+
+    spec = FleetSpec("wedge", 5, 1.2, seed=1, v_max=0.5, omega_max=2.0, lead_speed=0.2, duration=200.0,
+                     body=Body(0.15, 0.1, 0.05), tolerance=0.05)  # fmt: skip
+    assert "--body 0.15 0.1 0.05 --tolerance 0.05" in spec.command
+    sc = scenario_from_text(scenario_toml(spec), "generated", "small")
+    assert (sc.body, sc.run.tolerance) == (Body(0.15, 0.1, 0.05), 0.05)
+    doc = simulate(sc).summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc["robots"]

@@ -296,6 +296,7 @@ def _stuck_event(cfg: AgentConfig, t: float, progress: Progress, distance: float
 def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOutput:
     """One control tick of one robot, using only its observation."""
     pose = obs.pose
+    bounded = cfg.limits.bounded
     held = frozenset((*state.supervisor.conflicts, state.supervisor.rear_id))
     heard = remember(state.heard, obs, cfg.max_age, cfg.relevance, held)
     references = remember_references(state.references, obs, cfg.max_age)
@@ -333,7 +334,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.
-        motion = cfg.limits.scale(*tracking) if cfg.limits.bounded else tracking
+        motion = cfg.limits.scale(*tracking) if bounded else tracking
         sup_state, decision = decide(
             cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t
         )
@@ -345,14 +346,14 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         events.append(Event("nonfinite_command", obs.t, cfg.id, f"mode {mode}: ({v}, {omega}) replaced by (0, 0)"))
         v, omega = 0.0, 0.0
     limits = cfg.limits
-    if limits.bounded:
+    if bounded:
         v, omega = limits.scale(v, omega)
     guarded = guard(cfg.safety, cfg.supervisor.body, limits, cfg.dt, pose, v, omega, peers)
     if guarded.binding:
         v, omega = guarded.v, guarded.omega
         if state.guarded != guarded.binding:
             events.append(Event("safety", obs.t, cfg.id, f"{mode}: slowed to {v:.3f} m/s for {guarded.binding}"))
-    if limits.bounded:
+    if bounded:
         v, omega = limits.enforce(v, omega, state.command, cfg.dt)
     if mode != state.mode:
         events.append(Event("mode", obs.t, cfg.id, f"{state.mode} -> {mode}: {reason}"))

@@ -185,8 +185,6 @@ def decide(
     # An avoidance mode is kept for at least min_dwell: a heading-dependent VR prediction must not chatter.
     dwelling = state.mode.startswith("ll_") and t - state.since < params.min_dwell
     slot_x, slot_y = desired_slot(reference.x, reference.y, reference.theta, r, l)
-    # Tracking takes the robot along the way to its slot, which moves with the reference: no nearer it than that.
-    nearest_on_way = _segment_distance(reference.x, reference.y, x, y, slot_x, slot_y)
     # Conflicts: higher-ranked robots within the unsafe distance; lower-ranked ones yield to us.
     conflicts: list[tuple[float, Peer]] = []
     for peer in (reference, *peers):
@@ -205,8 +203,9 @@ def decide(
         # Predict with the motion the robot will really make: its tracking mode's command.
         closing = _closing_rate(pose, tracking_command, peer)
         ahead = rho + min(0.0, closing) * params.lookahead
-        if peer is reference:
-            ahead = max(ahead, nearest_on_way)
+        if peer is reference and closing < 0.0:
+            # Tracking takes the robot along the way to its slot, which moves with the reference: no nearer than that.
+            ahead = max(ahead, _segment_distance(peer.x, peer.y, x, y, slot_x, slot_y))
         # Release needs VR tracking to stay clear by release_margin over the lookahead: hysteresis.
         keep = held and closing < 0.0 and ahead <= unsafe + params.release_margin
         if body.unsafe(ahead) or keep:

@@ -11,7 +11,8 @@ slots by least cost (70 %) or as drawn, and FL followers in 30 % of the shapes w
 contact-free (no pair ever closer than 2D) and converged (every follower within the tolerance of its slot
 at the end). A trial in which some robot starts with no chain of neighbours within range to the leader
 (`deploy.generate.out_of_reach`) is counted apart: nothing can tell that robot where the reference is. Every
-failure is printed with the commands that reproduce it.
+failure is printed with the commands that reproduce it, and with the robots still holding at the end (the
+reference lost: a fleet that split by range while forming).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
     from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
+    from formation.protocol.messages import MODES
 
     seed, overrides, faults = job
     rng = np.random.default_rng(np.random.SeedSequence([2026, seed]))
@@ -62,6 +64,11 @@ def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
         "controller": controller,
         "robots": robots,
         "out_of_reach": out_of_reach(scenario),
+        "holding_at_end": [
+            rid
+            for rid, code in zip(result.trajectory.ids, result.trajectory.modes[-1], strict=True)
+            if MODES[code] == "hold"
+        ],
         "contacts": doc["contacts"],
         "converged": doc["converged"],
         "min_separation": doc["min_separation"],
@@ -102,6 +109,8 @@ def main() -> int:
         if r["contacts"] or not r["converged"]:
             off = ", ".join(f"{k} {v:.1f} m" for k, v in sorted(r["off_slot"].items())[:6])
             reach = f", out of reach at the start: {', '.join(r['out_of_reach'])}" if r["out_of_reach"] else ""
+            if r["holding_at_end"] and not r["out_of_reach"]:
+                reach = f", reference lost (holding at the end): {', '.join(r['holding_at_end'])}"
             print(
                 f"  failed: {r['command']} --out t.toml && formation simulate t.toml --controller {r['controller']}: "
                 f"contacts {r['contacts']}, off slot: {off}{reach}"

@@ -296,7 +296,8 @@ def _stuck_event(cfg: AgentConfig, t: float, progress: Progress, distance: float
 def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOutput:
     """One control tick of one robot, using only its observation."""
     pose = obs.pose
-    bounded = cfg.limits.bounded
+    limits = cfg.limits
+    bounded = limits.bounded
     held = frozenset((*state.supervisor.conflicts, state.supervisor.rear_id))
     heard = remember(state.heard, obs, cfg.max_age, cfg.relevance, held)
     references = remember_references(state.references, obs, cfg.max_age)
@@ -334,7 +335,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.
-        motion = cfg.limits.scale(*tracking) if bounded else tracking
+        motion = limits.scale(*tracking) if bounded else tracking
         sup_state, decision = decide(
             cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t
         )
@@ -345,7 +346,6 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         # Never pass a non-finite command to the wheels; stop and say so.
         events.append(Event("nonfinite_command", obs.t, cfg.id, f"mode {mode}: ({v}, {omega}) replaced by (0, 0)"))
         v, omega = 0.0, 0.0
-    limits = cfg.limits
     if bounded:
         v, omega = limits.scale(v, omega)
     guarded = guard(cfg.safety, cfg.supervisor.body, limits, cfg.dt, pose, v, omega, peers)

@@ -13,15 +13,14 @@ n = 9 and n = 30. `--set` applies a scenario override to every trial (e.g. `--se
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
+from pathlib import Path
 from typing import Any
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).parent))
+from trials import finish, outcome, run_trials
 
 
 @dataclass(frozen=True)
@@ -63,15 +62,11 @@ def trial(job: tuple[str, int, list[str]]) -> dict[str, Any]:
     return {
         "case": name,
         "seed": seed,
-        "contacts": doc["contacts"],
-        "converged": doc["converged"],
-        "min_separation": doc["min_separation"],
-        "max_speed": float(np.abs(result.commands[:, :, 0]).max()),
+        **outcome(result, doc),
         "settled": None if None in settled else max(s for s in settled if s is not None),
         "stuck": [rid for rid, r in doc["robots"].items() if r["status"] == "stuck"],
         "stuck_episodes": sum(1 for e in result.events if e.kind == "stuck"),
         "safety_events": sum(1 for e in result.events if e.kind == "safety"),
-        "unconverged": {rid: r["final_error"] for rid, r in doc["robots"].items() if r["final_error"] > 0.5},
         "wall_time": result.wall_time,
     }
 
@@ -91,8 +86,7 @@ def main() -> int:
         for seed in range(args.first_seed, args.first_seed + (args.trials or CASES[name].trials))
     ]
     started = time.perf_counter()
-    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(trial, jobs))
+    results = run_trials(trial, jobs, args.jobs)
     print(
         f"{'case':<11}{'trials':>7}{'contact-free':>14}{'converged':>11}{'min sep (m)':>13}"
         f"{'worst |v|':>11}{'slowest settle':>16}{'stuck at end':>14}{'stuck episodes':>16}{'safety':>8}"
@@ -111,16 +105,13 @@ def main() -> int:
         )
         for r in rows:
             if r["contacts"] or not r["converged"]:
-                worst = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["unconverged"].items())[:6])
+                worst = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["off_slot"].items())[:6])
                 print(
                     f"   seed {r['seed']:>3}: contacts {r['contacts']}, min sep {r['min_separation']:.2f}, "
                     f"stuck {r['stuck']}, off slot: {worst}",
                     file=sys.stderr,
                 )
-    print(f"({len(results)} trials in {time.perf_counter() - started:.0f} s on {args.jobs} processes)")
-    if args.json:
-        with open(args.json, "w") as out:
-            json.dump(results, out)
+    finish(results, started, args.jobs, args.json)
     return 0
 
 

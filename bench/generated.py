@@ -18,15 +18,15 @@ reference lost: a fleet that split by range while forming).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
+from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).parent))
 import numpy as np
+from trials import finish, outcome, run_trials
 
 from formation.deploy.generate import SHAPES
 
@@ -57,7 +57,6 @@ def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
     )  # fmt: skip
     scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)
     result = simulate(scenario)
-    doc = result.summary()
     return {
         "seed": seed,
         "command": f"formation scenario {spec.command}",
@@ -69,12 +68,8 @@ def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
             for rid, code in zip(result.trajectory.ids, result.trajectory.modes[-1], strict=True)
             if MODES[code] == "hold"
         ],
-        "contacts": doc["contacts"],
-        "converged": doc["converged"],
-        "min_separation": doc["min_separation"],
-        "max_speed": float(np.abs(result.commands[:, :, 0]).max()),
+        **outcome(result, result.summary()),
         "v_max": v_max,
-        "off_slot": {rid: r["final_error"] for rid, r in doc["robots"].items() if r["final_error"] > 0.5},
         "wall_time": result.wall_time,
     }
 
@@ -90,8 +85,7 @@ def main() -> int:
     args = parser.parse_args()
     started = time.perf_counter()
     jobs = [(seed, args.set, args.fault) for seed in range(args.first_seed, args.first_seed + args.trials)]
-    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(trial, jobs))
+    results = run_trials(trial, jobs, args.jobs)
     for law in ("vss", "fl"):
         rows = [r for r in results if r["controller"] == law]
         if not rows:
@@ -115,10 +109,7 @@ def main() -> int:
                 f"  failed: {r['command']} --out t.toml && formation simulate t.toml --controller {r['controller']}: "
                 f"contacts {r['contacts']}, off slot: {off}{reach}"
             )
-    print(f"({len(results)} trials in {time.perf_counter() - started:.0f} s on {args.jobs} processes)")
-    if args.json:
-        with open(args.json, "w") as out:
-            json.dump(results, out)
+    finish(results, started, args.jobs, args.json)
     return 0
 
 

@@ -10,12 +10,13 @@ uses), seeded by (seed, k): x in [40, 130], y in [-40, 40], theta in [-pi, pi), 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
+from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, str(Path(__file__).parent))
+from trials import finish, outcome, run_trials
 
 from formation.deploy.generate import random_starts
 from formation.deploy.scenario import bundled, load_scenario
@@ -38,13 +39,10 @@ def trial(args: tuple[str, int, int, float, list[str]]) -> dict[str, Any]:
     result = simulate(load_scenario(bundled(formation), overrides))
     summary = result.summary()
     return {
-        "max_speed": float(abs(result.commands[:, :, 0]).max()),
         "formation": formation,
         "trial": index,
         "poses": poses,
-        "contacts": summary["contacts"],
-        "converged": summary["converged"],
-        "min_separation": summary["min_separation"],
+        **outcome(result, summary),
         "final_errors": {k: v["final_error"] for k, v in summary["robots"].items()},
         "modes": {k: v["modes_used"] for k, v in summary["robots"].items()},
     }
@@ -62,8 +60,7 @@ def main() -> int:
     args = parser.parse_args()
     work = [(f, i, args.seed, args.duration, args.set) for f in args.formations for i in range(args.trials)]
     started = time.perf_counter()
-    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(trial, work, chunksize=4))
+    results = run_trials(trial, work, args.jobs, chunksize=4)
     print(f"{'formation':<10}{'trials':>7}{'contact-free':>14}{'converged':>11}{'both':>7}{'max |v| median/max':>21}")
     for formation in args.formations:
         rows = [r for r in results if r["formation"] == formation]
@@ -82,10 +79,7 @@ def main() -> int:
                     f"errors {', '.join(f'{k} {v:.2f}' for k, v in r['final_errors'].items() if v)}",
                     file=sys.stderr,
                 )
-    print(f"({len(results)} runs in {time.perf_counter() - started:.0f} s)")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh)
+    finish(results, started, args.jobs, args.json)
     return 0
 
 

@@ -137,15 +137,16 @@ def start_poses(spec: FleetSpec, offsets: Sequence[tuple[float, float]]) -> list
     xs, ys = [p[0] for p in points] + [0.0], [p[1] for p in points] + [0.0]
     cx, cy = (max(xs) + min(xs)) / 2.0, (max(ys) + min(ys)) / 2.0
     gap = spec.body.unsafe_distance + START_MARGIN
+    room = BOX_ROOM * len(offsets) * gap * gap
     if spec.scatter is None:
         width, height = max(xs) - min(xs) + 2 * spec.spacing, max(ys) - min(ys) + 2 * spec.spacing
-        if width * height < BOX_ROOM * len(offsets) * gap * gap:
+        if width * height < room:
             # A tight shape's own box cannot hold its starts apart: grown, in proportion, to twice the room.
-            grow = math.sqrt(2.0 * BOX_ROOM * len(offsets) * gap * gap / (width * height))
+            grow = math.sqrt(2.0 * room / (width * height))
             width, height = width * grow, height * grow
     else:
         width, height = spec.scatter
-    if width * height < BOX_ROOM * len(offsets) * gap * gap:
+    if width * height < room:
         raise ScenarioError(
             "--scatter", "W H", f"a {width:g} x {height:g} m box is too small for {len(offsets)} robots {gap:g} m apart"
         )

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from formation.agents.geometry import desired_slot, slot_velocity
+from formation.agents.geometry import desired_slot, rigid_velocity, slot_heading, slot_velocity, turning_reference
 from formation.agents.laws import (
     FlGains,
     LeaderPoint,
@@ -182,31 +182,48 @@ def peers_now(heard: tuple[Broadcast, ...], t: float) -> list[Peer]:
 
 
 def vr_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
-    """VR tracking of the reference, in the configured law family."""
+    """VR tracking, in the configured law family, of the pose whose tracking puts the robot on its slot: the
+    reference itself, or on a turn the point `turning_reference` gives (the paper's VR would sit off the slot)."""
     r, l = cfg.offset
-    ref_pose = (reference.x, reference.y, reference.theta)
     u_r = (reference.v, reference.omega)
+    if not cfg.supervisor.slot_heading:
+        ref_pose = (reference.x, reference.y, reference.theta)
+        velocity = None
+    else:
+        ref_pose, velocity = turning_reference(reference.x, reference.y, reference.theta, *u_r, r, l)
     if cfg.controller == "fl":
-        return fl_vr(pose, ref_pose, u_r, r, l, cfg.fl)
-    return vss_vr(pose, ref_pose, u_r, r, l, cfg.vss)
+        return fl_vr(pose, ref_pose, u_r, r, l, cfg.fl, velocity)
+    return vss_vr(pose, ref_pose, u_r, r, l, cfg.vss, velocity)
 
 
 def approach_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
-    """The castor tracks the point D ahead of the slot (the VRR), moving with it: the control point then
-    comes to the slot as the heading turns to the slot's own heading."""
+    """The castor tracks the point D ahead of the slot (the VRR) along the slot's heading, moving with it: the
+    control point then comes to the slot as the heading turns to the slot's own heading."""
     r, l = cfg.offset
     D = cfg.supervisor.body.D
-    ahead = desired_slot(reference.x, reference.y, reference.theta, r, l - D)
-    velocity = slot_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, r, l - D)
+    x_r, y_r, th_r, v_r, w_r = reference.x, reference.y, reference.theta, reference.v, reference.omega
+    if w_r == 0.0 or not cfg.supervisor.slot_heading:
+        ahead = desired_slot(x_r, y_r, th_r, r, l - D)
+        velocity = slot_velocity(x_r, y_r, th_r, v_r, w_r, r, l - D)
+    else:
+        heading = slot_heading(th_r, v_r, w_r, r, l)
+        x_s, y_s = desired_slot(x_r, y_r, th_r, r, l)
+        ahead = x_s + D * math.cos(heading), y_s + D * math.sin(heading)
+        velocity = rigid_velocity(x_r, y_r, th_r, v_r, w_r, ahead[0], ahead[1])
     if cfg.controller == "fl":
         return fl_point(pose, D, ahead, velocity, cfg.fl)
     return vss_point(pose, D, ahead, velocity, cfg.vss)
 
 
 def tracking_command(
-    cfg: AgentConfig, mode: str, pose: tuple[float, float, float], reference: Peer, theta_integral: float
+    cfg: AgentConfig,
+    mode: str,
+    pose: tuple[float, float, float],
+    reference: Peer,
+    theta_integral: float,
+    heading: float,
 ) -> Vec2:
-    """The command of a tracking mode (no conflict): approach, orientation or VR tracking."""
+    """The command of a tracking mode (no conflict): approach, orientation (to the slot's heading) or VR tracking."""
     if mode == "approach":
         return approach_command(cfg, pose, reference)
     if mode == "orientation":
@@ -215,8 +232,8 @@ def tracking_command(
         # spot while the formation drives off would leave it behind, out of range of everyone.
         v = orientation_speed(reference, pose[2])
         if cfg.controller == "fl":
-            return v, fl_orientation(pose[2], reference.theta, reference.omega, cfg.fl)
-        return v, vss_orientation(pose[2], reference.theta, reference.omega, theta_integral, cfg.orientation)
+            return v, fl_orientation(pose[2], heading, reference.omega, cfg.fl)
+        return v, vss_orientation(pose[2], heading, reference.omega, theta_integral, cfg.orientation)
     return vr_command(cfg, pose, reference)
 
 
@@ -322,8 +339,10 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
     elif reference is None:
         mode, (v, omega), reason = "hold", (0.0, 0.0), "reference not heard"
     else:
-        e_theta = wrap_angle(pose[2] - reference.theta)
         r, l = cfg.offset
+        sh = cfg.supervisor.slot_heading
+        heading = slot_heading(reference.theta, reference.v, reference.omega, r, l) if sh else reference.theta
+        e_theta = wrap_angle(pose[2] - heading)
         slot = desired_slot(reference.x, reference.y, reference.theta, r, l)
         distance = math.hypot(slot[0] - pose[0], slot[1] - pose[1])
         progress = advance(cfg.progress, state.progress, obs.t, distance, cfg.tolerance)
@@ -331,7 +350,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
             events.append(_stuck_event(cfg, obs.t, progress, distance))
         track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance)
         integral = state.theta_integral if state.mode == "orientation" else 0.0
-        tracking = tracking_command(cfg, track, pose, reference, integral)
+        tracking = tracking_command(cfg, track, pose, reference, integral, heading)
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.

@@ -30,15 +30,50 @@ def desired_slot(x_r: float, y_r: float, theta_r: float, r: float, l: float) -> 
     return slot_point(x_r, y_r, math.cos(theta_r), math.sin(theta_r), r, l)
 
 
+def rigid_velocity(
+    x_r: float, y_r: float, theta_r: float, v_r: float, omega_r: float, x: float, y: float
+) -> tuple[float, float]:
+    """Velocity of the point (x, y) rigidly attached to a reference moving as a unicycle at (v_r, omega_r)."""
+    return v_r * math.cos(theta_r) - omega_r * (y - y_r), v_r * math.sin(theta_r) + omega_r * (x - x_r)
+
+
 def slot_velocity(
     x_r: float, y_r: float, theta_r: float, v_r: float, omega_r: float, r: float, l: float
 ) -> tuple[float, float]:
     """Velocity of the desired slot (the VRR), a point rigidly attached to the moving reference."""
     x_s, y_s = desired_slot(x_r, y_r, theta_r, r, l)
-    return (
-        v_r * math.cos(theta_r) - omega_r * (y_s - y_r),
-        v_r * math.sin(theta_r) + omega_r * (x_s - x_r),
-    )
+    return rigid_velocity(x_r, y_r, theta_r, v_r, omega_r, x_s, y_s)
+
+
+def slot_heading(theta_r: float, v_r: float, omega_r: float, r: float, l: float) -> float:
+    """The heading of a robot that keeps its slot: the direction the slot moves in (against it while the reference
+    reverses, as the reference itself does), which turns with the reference; theta_r without a turn."""
+    if omega_r == 0.0:
+        return theta_r
+    forward = -1.0 if v_r < 0.0 else 1.0
+    along, across = (v_r + omega_r * r) * forward, -omega_r * l * forward
+    if along == 0.0 and across == 0.0:  # the slot sits still, at the centre of the turn
+        return theta_r
+    return theta_r + math.atan2(across, along)
+
+
+def turning_reference(
+    x_r: float, y_r: float, theta_r: float, v_r: float, omega_r: float, r: float, l: float
+) -> tuple[tuple[float, float, float], tuple[float, float]]:
+    """The pose and point velocity a VR law must track for follower i to sit on its slot while the reference turns.
+
+    On a turn a robot on its slot has the slot's heading (`slot_heading`), not theta_r, so its VR lies off the
+    reference: tracking the reference itself would settle about l |phi| off the slot. The returned pose is where
+    that VR lies, with the slot's heading; it moves rigidly with the reference. Without a turn it is the
+    reference itself, unchanged to the bit (the paper's VR tracking).
+    """
+    c_r, s_r = math.cos(theta_r), math.sin(theta_r)
+    if omega_r == 0.0:
+        return (x_r, y_r, theta_r), (v_r * c_r, v_r * s_r)
+    heading = slot_heading(theta_r, v_r, omega_r, r, l)
+    x_s, y_s = slot_point(x_r, y_r, c_r, s_r, r, l)
+    x_q, y_q = vr_point(x_s, y_s, heading, r, l)
+    return (x_q, y_q, heading), rigid_velocity(x_r, y_r, theta_r, v_r, omega_r, x_q, y_q)
 
 
 def tracking_error(

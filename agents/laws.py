@@ -73,8 +73,13 @@ def sliding_surface(pose_i: Pose, pose_r: Pose, r: float, l: float) -> Vec2:
     return e_x - e_th * ar * math.sin(pose_i[2]), e_y + e_th * ar * math.cos(pose_i[2])
 
 
-def vss_vr(pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: VssGains) -> Vec2:
+def vss_vr(
+    pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: VssGains, velocity_r: Vec2 | None = None
+) -> Vec2:
     """Sliding-mode VR tracking: u solves dS/dt = -K S - Q sat(S / epsilon) exactly.
+
+    The reference moves as a unicycle with u_r = (v_r, omega_r), or, given velocity_r, its point moves at
+    velocity_r while its heading turns at omega_r (a virtual reference, `geometry.turning_reference`).
 
     dS/dt = C B_i u + (dC/dt) e - C B_r u_r, and dC/dt e = G u is linear in omega_i, so the
     equivalent control of (19) is implicit; moving G into the input matrix, M = C B_i + G, gives
@@ -96,8 +101,9 @@ def vss_vr(pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: Vss
     m21 = s
     m22 = -r * s + l * c + ar * c - ar * e_th * s
     # C B_r u_r: the reference's motion seen through the sliding function.
-    ff1 = v_r * math.cos(pose_r[2]) - ar * s * w_r
-    ff2 = v_r * math.sin(pose_r[2]) + ar * c * w_r
+    vx_r, vy_r = (v_r * math.cos(pose_r[2]), v_r * math.sin(pose_r[2])) if velocity_r is None else velocity_r
+    ff1 = vx_r - ar * s * w_r
+    ff2 = vy_r + ar * c * w_r
     rhs1 = ff1 - gains.K[0] * s1 - gains.Q[0] * sat(s1 / gains.epsilon)
     rhs2 = ff2 - gains.K[1] * s2 - gains.Q[1] * sat(s2 / gains.epsilon)
     return (m22 * rhs1 - m12 * rhs2) / det, (-m21 * rhs1 + m11 * rhs2) / det
@@ -129,8 +135,12 @@ def fl_point(pose_i: Pose, D: float, target: Vec2, target_velocity: Vec2, gains:
     return c * w1 + s * w2, (-s * w1 + c * w2) / D
 
 
-def fl_vr(pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: FlGains) -> Vec2:
+def fl_vr(
+    pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: FlGains, velocity_r: Vec2 | None = None
+) -> Vec2:
     """VR tracking by input-output feedback linearization ([12]): d(p_v - p_r)/dt = -k (p_v - p_r).
+
+    velocity_r, if given, is the reference point's velocity (else v_r along its heading), as in `vss_vr`.
 
     The position part B_v of (5) has det B_v = l, so the law does not exist for a line (l = 0).
     """
@@ -140,8 +150,9 @@ def fl_vr(pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: FlGa
     v_r = u_r[0]
     c, s = math.cos(th), math.sin(th)
     e_x, e_y, _ = tracking_error(pose_i, pose_r, r, l)
-    w1 = v_r * math.cos(pose_r[2]) - gains.k[0] * e_x
-    w2 = v_r * math.sin(pose_r[2]) - gains.k[1] * e_y
+    vx_r, vy_r = (v_r * math.cos(pose_r[2]), v_r * math.sin(pose_r[2])) if velocity_r is None else velocity_r
+    w1 = vx_r - gains.k[0] * e_x
+    w2 = vy_r - gains.k[1] * e_y
     # B_v^-1 = (1/l) [[-r s + l c, r c + l s], [-s, c]]
     return ((-r * s + l * c) * w1 + (r * c + l * s) * w2) / l, (-s * w1 + c * w2) / l
 

@@ -30,6 +30,9 @@ class SupervisorParams:
     approach: float = math.inf
     """Beyond this distance from its slot a robot approaches it by tracking the slot with its castor (mode
     `approach`), and VR tracking takes over within half of it. inf: never (the paper)."""
+    slot_heading: bool = True
+    """On a lead turn, steer to the slot's own heading and track the VR pose that keeps the robot on its slot
+    (`geometry.turning_reference`); False: the paper's VR tracking of the reference, which settles off the slot."""
 
 
 APPROACH_ALIGNED = math.radians(20.0)

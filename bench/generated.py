@@ -13,6 +13,9 @@ at the end). A trial in which some robot starts with no chain of neighbours with
 (`deploy.generate.out_of_reach`) is counted apart: nothing can tell that robot where the reference is. Every
 failure is printed with the commands that reproduce it, and with the robots still holding at the end (the
 reference lost: a fleet that split by range while forming).
+
+With --turning the leader also turns, at a rate drawn (last, so the other draws stay those of the same seed)
+uniformly within +-omega_f: the largest rate at most omega_max / 2 at which every slot moves within 0.9 v_max.
 """
 
 from __future__ import annotations
@@ -34,13 +37,30 @@ FL_SHAPES = ("column", "wedge", "circle")
 """The shapes whose every slot has l != 0."""
 
 
-def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
-    from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml
+def turn_bound(offsets: list[tuple[float, float]], lead: float, v_max: float, omega_max: float) -> float:
+    """The largest turn rate (either way, at most omega_max / 2) at which every slot moves within 0.9 v_max."""
+    from formation.agents.geometry import slot_velocity
+
+    def fits(w: float) -> bool:
+        return all(
+            math.hypot(*slot_velocity(0.0, 0.0, 0.0, lead, s * w, *o)) <= 0.9 * v_max for o in offsets for s in (1, -1)
+        )
+
+    low, high = 0.0, 0.5 * omega_max
+    if fits(high):
+        return high
+    for _ in range(40):
+        low, high = (0.5 * (low + high), high) if fits(0.5 * (low + high)) else (low, 0.5 * (low + high))
+    return low
+
+
+def trial(job: tuple[int, list[str], list[str], bool]) -> dict[str, Any]:
+    from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml, slots
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
     from formation.protocol.messages import MODES
 
-    seed, overrides, faults = job
+    seed, overrides, faults, turning = job
     rng = np.random.default_rng(np.random.SeedSequence([2026, seed]))
     shape = SHAPES[int(rng.integers(len(SHAPES)))]
     robots = int(rng.integers(2, 13))
@@ -51,9 +71,13 @@ def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
     comm_range = math.inf if rng.random() < 0.4 else float(rng.uniform(3.0, 8.0)) * spacing
     assign = "random" if rng.random() < 0.3 else "nearest"
     controller = "fl" if rng.random() < 0.3 and shape in FL_SHAPES else "vss"
+    turn = 0.0
+    if turning:
+        bound = turn_bound(slots(shape, robots - 1, spacing), lead, v_max, omega_max)
+        turn = round(float(rng.uniform(-1.0, 1.0)) * bound, 4)
     spec = FleetSpec(
         shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=lead,
-        range=comm_range, duration=600.0, assign=assign,
+        range=comm_range, duration=600.0, assign=assign, lead_turn=turn,
     )  # fmt: skip
     scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)
     result = simulate(scenario)
@@ -62,6 +86,7 @@ def trial(job: tuple[int, list[str], list[str]]) -> dict[str, Any]:
         "command": f"formation scenario {spec.command}",
         "controller": controller,
         "robots": robots,
+        "lead_turn": turn,
         "out_of_reach": out_of_reach(scenario),
         "holding_at_end": [
             rid
@@ -82,9 +107,12 @@ def main() -> int:
     parser.add_argument("--set", action="append", default=[], help="scenario override for every trial")
     parser.add_argument("--fault", action="append", default=[], help="channel fault for every trial")
     parser.add_argument("--json", help="write every trial's result here")
+    parser.add_argument("--turning", action="store_true", help="the leader turns too (see above)")
     args = parser.parse_args()
     started = time.perf_counter()
-    jobs = [(seed, args.set, args.fault) for seed in range(args.first_seed, args.first_seed + args.trials)]
+    jobs = [
+        (seed, args.set, args.fault, args.turning) for seed in range(args.first_seed, args.first_seed + args.trials)
+    ]
     results = run_trials(trial, jobs, args.jobs)
     for law in ("vss", "fl"):
         rows = [r for r in results if r["controller"] == law]

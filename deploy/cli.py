@@ -517,10 +517,12 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
         body = Body(D, d, delta)
     if not args.tolerance > 0:
         raise ScenarioError("--tolerance", "T", f"must be > 0, got {args.tolerance:g}")
+    if not math.isfinite(args.lead_turn):
+        raise ScenarioError("--lead-turn", "W", f"must be finite, got {args.lead_turn:g}")
     spec = FleetSpec(
         args.shape, args.robots, args.spacing, tuple(args.scatter) if args.scatter else None, args.seed,
         v_max, omega_max, args.lead_speed, args.range, args.duration, args.dt, body, name=Path(args.out).stem,
-        assign=args.assign, tolerance=args.tolerance,
+        assign=args.assign, tolerance=args.tolerance, lead_turn=args.lead_turn,
     )  # fmt: skip
     text = scenario_toml(spec)
     written = scenario_from_text(text, args.out, Path(args.out).stem)  # what is written must load
@@ -701,6 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, default=0, help="seed of the start poses (0)")
     gen.add_argument("--limits", nargs=2, type=float, metavar=("V", "W"), help="v_max, omega_max (2 x lead speed, 1)")
     gen.add_argument("--lead-speed", type=float, default=2.5, help="the leader's speed (2.5 m/s)")
+    gen.add_argument(
+        "--lead-turn", type=float, default=0.0, metavar="W", help="the leader's turn rate (rad/s; 0: a straight line)"
+    )
     gen.add_argument("--range", type=float, default=math.inf, help="communication range (m; inf)")
     gen.add_argument("--duration", type=float, default=600.0, help="simulated seconds (600)")
     gen.add_argument("--dt", type=float, default=0.05, help="time step (0.05 s)")

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from formation.agents.geometry import slot_point
+from formation.agents.geometry import slot_point, slot_velocity
 from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
@@ -102,6 +102,8 @@ class FleetSpec:
     """Metres from its slot beyond which a follower approaches it castor first (docs/reactive.md)."""
     tolerance: float = 0.5
     """Metres from its slot within which a follower counts as converged."""
+    lead_turn: float = 0.0
+    """The leader's turn rate (rad/s): it drives a circle of radius lead_speed / lead_turn, the formation with it."""
 
     @property
     def command(self) -> str:
@@ -128,6 +130,8 @@ class FleetSpec:
             words.append(f"--body {self.body.D:g} {self.body.d:g} {self.body.delta:g}")
         if self.tolerance != default.tolerance:
             words.append(f"--tolerance {self.tolerance:g}")
+        if self.lead_turn != default.lead_turn:
+            words.append(f"--lead-turn {self.lead_turn:g}")
         return " ".join(words)
 
 
@@ -268,6 +272,20 @@ def _vector(values: Sequence[float]) -> str:
     return "[" + ", ".join(f"{v!r}" for v in values) + "]"
 
 
+def _turn_within_limits(spec: FleetSpec, offsets: Sequence[tuple[float, float]], v_max: float) -> None:
+    """The loader's rule, named by the option: on the lead turn every slot must move within the motors."""
+    if abs(spec.lead_turn) > spec.omega_max:
+        raise ScenarioError(
+            "--lead-turn", "W", f"{abs(spec.lead_turn):g} rad/s is above omega_max = {spec.omega_max:g} rad/s"
+        )
+    fastest = max(math.hypot(*slot_velocity(0.0, 0.0, 0.0, spec.lead_speed, spec.lead_turn, *o)) for o in offsets)
+    if fastest > v_max:
+        raise ScenarioError(
+            "--lead-turn", "W", f"{spec.lead_turn:g} rad/s moves the outermost slot at {fastest:.3g} m/s, above "
+            f"v_max = {v_max:g} m/s: raise --limits or lower the turn",
+        )  # fmt: skip
+
+
 def scenario_toml(spec: FleetSpec) -> str:
     """The scenario file's text: every section written out, so that the file says what the run does."""
     from formation.deploy.scenario import closest_unsafe_slots  # here: the command line's shapes stay light
@@ -287,6 +305,7 @@ def scenario_toml(spec: FleetSpec) -> str:
     elif spec.assign != "random":
         raise ScenarioError("--assign", "assign", f"must be 'nearest' or 'random', got {spec.assign!r}")
     v_max = 2.0 * spec.lead_speed if spec.v_max is None else spec.v_max
+    _turn_within_limits(spec, offsets, v_max)
     vss, orientation, ll, fl, body = VssGains(), OrientationGains(), LLGains(), FlGains(), spec.body
     sup, safety = SupervisorParams(), SafetyParams()
     name = spec.name or f"{spec.shape}{spec.robots}"
@@ -313,6 +332,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         f"lookahead = {sup.lookahead!r}",
         f"min_dwell = {sup.min_dwell!r}",
         f"approach = {spec.approach!r}",
+        f"slot_heading = {str(sup.slot_heading).lower()}",
         "",
         "[safety]",
         f"enabled = {str(safety.enabled).lower()}",
@@ -351,7 +371,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         'role = "leader"',
         "priority = 0",
         "pose = [0.0, 0.0, 0.0]",
-        f"velocity = [{spec.lead_speed!r}, 0.0]",
+        f"velocity = [{spec.lead_speed!r}, {spec.lead_turn!r}]",
     ]
     for k, ((r, l), pose) in enumerate(zip(offsets, poses, strict=True), start=1):
         lines += [

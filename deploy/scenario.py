@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
-from formation.agents.geometry import slot_point
+from formation.agents.geometry import slot_point, slot_velocity
 from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
 from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
@@ -257,7 +257,7 @@ exit at the entry angle ("until aligned"): the supervisor of Section 4.2 alone."
 def _supervisor(t: Table, body: Body) -> SupervisorParams:
     rules = t.string("rules", RULES[0], choices=RULES)
     if rules == "paper":
-        for name in (*PAPER_RULES, "orientation_exit_deg", "approach"):
+        for name in (*PAPER_RULES, "orientation_exit_deg", "approach", "slot_heading"):
             if t.has(name):
                 raise t.fail(name, "cannot be set with rules = 'paper' (which turns every extension off)")
     enter = t.number(
@@ -281,6 +281,7 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
         lookahead=t.number("lookahead", defaults["lookahead"], low=0.0),
         min_dwell=t.number("min_dwell", defaults["min_dwell"], low=0.0),
         approach=t.number("approach", _SUPERVISOR.approach, low=0.0, strict_low=True, finite=False),
+        slot_heading=t.boolean("slot_heading", rules != "paper"),
     )
     t.finish()
     return params
@@ -374,9 +375,10 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
 
     robots = _robots(top, source)
     _no_overlap(robots, body, source)
+    _within_limits(robots, limits, source)
     if check_formation:
         _formation_is_safe(robots, body, source)
-    _within_limits(robots, limits, source)
+        _slots_within_limits(robots, limits, source)
     _sampled_loops_converge(run.dt, vss, orientation, ll, fl, source)
     ids = {r.id for r in robots}
 
@@ -536,6 +538,21 @@ def _within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> 
         raise ScenarioError(
             source, "limits.omega_max", f"{limits.omega_max:g} rad/s is below the lead turn rate {abs(omega):g} rad/s"
         )
+
+
+def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> None:
+    """On a lead turn a slot moves faster than the lead the farther out it lies: a follower must be able to match it."""
+    leader = next(r for r in robots if r.role == "leader")
+    v, omega = leader.velocity
+    for robot in robots:
+        if robot.role != "follower":
+            continue
+        speed = math.hypot(*slot_velocity(0.0, 0.0, 0.0, v, omega, *robot.offset))
+        if speed > limits.v_max:
+            raise ScenarioError(
+                source, f"robots[{robot.id}].offset", f"puts its slot where it moves at {speed:.3g} m/s on the lead "
+                f"turn ({omega:g} rad/s), above limits.v_max = {limits.v_max:g} m/s: it could never keep its slot",
+            )  # fmt: skip
 
 
 def _sampled_loops_converge(

@@ -7,12 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from formation.agents.geometry import desired_slot, sat, tracking_error, vr_point
+from formation.agents.geometry import desired_slot, sat, tracking_error, turning_reference, vr_point
 from formation.agents.laws import (
     FlGains,
     LeaderPoint,
     LLGains,
     OrientationGains,
+    Pose,
+    Vec2,
     VssGains,
     fl_ll,
     fl_vr,
@@ -85,6 +87,37 @@ def test_vss_vr_imposes_the_reaching_law_instantaneously(r: float, l: float) -> 
         s = np.array(sliding_surface(pose_i, pose_r, r, l))
         law = -np.array(VSS.K) * s - np.array(VSS.Q) * np.array([sat(v / VSS.epsilon) for v in s])
         assert surface_rate(pose_i, pose_r, u, u_r, r, l) == pytest.approx(law, abs=1e-5)
+
+
+@pytest.mark.parametrize(("r", "l"), [(10.0, 15.0), (0.0, 30.0), (10.0, 0.0), (-4.0, 2.0)])
+def test_both_vr_laws_keep_their_design_against_a_turning_reference(r: float, l: float) -> None:
+    """Given the virtual reference of a lead turn (its point velocity and heading rate), the VSS law still imposes
+    the reaching law and the FL law still linearizes the error, both measured along the moving virtual pose."""
+    rng = np.random.default_rng(11)
+    fl = FlGains(k=(0.5, 0.8))
+    for _ in range(20):
+        lead = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
+        u_r = (float(rng.uniform(0.5, 3.0)), float(rng.choice([-1, 1]) * rng.uniform(0.01, 0.2)))
+        pose_q, velocity = turning_reference(*lead, *u_r, r, l)
+        pose_i = (pose_q[0] + rng.uniform(-20, 20), pose_q[1] + rng.uniform(-20, 20), pose_q[2] + rng.uniform(-1, 1))
+        h = 1e-6
+
+        def virtual(t: float, lead: Pose = lead, u_r: Vec2 = u_r) -> Pose:
+            return turning_reference(*arc_step(*lead, *u_r, t), *u_r, r, l)[0]
+
+        u = vss_vr(pose_i, pose_q, u_r, r, l, VSS, velocity)
+        s = np.array(sliding_surface(pose_i, pose_q, r, l))
+        law = -np.array(VSS.K) * s - np.array(VSS.Q) * np.array([sat(v / VSS.epsilon) for v in s])
+        fwd = sliding_surface(arc_step(*pose_i, *u, h), virtual(h), r, l)
+        back = sliding_surface(arc_step(*pose_i, *u, -h), virtual(-h), r, l)
+        assert (np.array(fwd) - back) / (2 * h) == pytest.approx(law, abs=1e-5)
+        if l == 0.0:
+            continue
+        u = fl_vr(pose_i, pose_q, u_r, r, l, fl, velocity)
+        e = np.array(tracking_error(pose_i, pose_q, r, l)[:2])
+        fwd_e = tracking_error(arc_step(*pose_i, *u, h), virtual(h), r, l)[:2]
+        back_e = tracking_error(arc_step(*pose_i, *u, -h), virtual(-h), r, l)[:2]
+        assert (np.array(fwd_e) - back_e) / (2 * h) == pytest.approx(-np.array(fl.k) * e, abs=1e-5)
 
 
 def test_vss_vr_refuses_a_degenerate_offset() -> None:

@@ -93,6 +93,16 @@ def test_the_command_writes_a_file_that_simulate_runs(cli: Cli, tmp_path: Path) 
     flat = cli("scenario", "--shape", "column", "--robots", "3", "--spacing", "20", "--body", "0", "1", "0.3",
                "--out", str(tmp_path / "y.toml"))  # fmt: skip
     assert flat.returncode == 2 and "--body" in flat.stderr and flat.stderr.count("\n") == 1
+    turn = tmp_path / "turn.toml"
+    made = cli("scenario", "--shape", "wedge", "--robots", "5", "--spacing", "15", "--lead-turn", "0.05",
+               "--out", str(turn))  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    assert load_scenario(turn).robot("R").velocity == (2.5, 0.05) and "--lead-turn 0.05" in turn.read_text()
+    for value, problem in (("0.1", "above v_max = 5 m/s"), ("1.5", "above omega_max = 1 rad/s"), ("nan", "finite")):
+        bad = cli("scenario", "--shape", "wedge", "--robots", "7", "--spacing", "15", "--lead-turn", value,
+                  "--out", str(tmp_path / "z.toml"))  # fmt: skip
+        assert bad.returncode == 2 and bad.stderr.startswith("formation: error: --lead-turn") and problem in bad.stderr
+        assert bad.stderr.count("\n") == 1
 
 
 def test_a_spacing_that_makes_neighbours_unsafe_is_refused_naming_the_spacing() -> None:

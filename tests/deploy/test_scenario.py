@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from formation.deploy.scenario import bundled, bundled_names, load_scenario
+from formation.deploy.scenario import bundled, bundled_names, load_scenario, scenario_from_text
 from formation.protocol.body import Body
 from formation.protocol.errors import ScenarioError
 from tests.conftest import Cli
@@ -231,6 +231,28 @@ def test_motors_slower_than_the_lead_speed_are_rejected() -> None:
         load_scenario(bundled("column"), ["limits.v_max=2.0"])
     assert info.value.key == "limits.v_max" and "below the lead speed 2.5" in info.value.problem
     assert load_scenario(bundled("column"), ["limits.v_max=2.5"]).limits.v_max == 2.5
+
+
+def test_a_slot_that_moves_faster_than_the_motors_on_the_lead_turn_is_rejected() -> None:
+    # F1's slot is 30 m behind R: on a turn at omega it moves at hypot(2.5, 30 omega), 3.08 m/s at 0.06 rad/s.
+    turn = ["limits.v_max=3.0", "limits.omega_max=1.0"]
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), [*turn, "robots.R.velocity=[2.5, 0.06]"])
+    assert info.value.key == "robots[F1].offset" and "3.08 m/s on the lead turn" in info.value.problem
+    assert load_scenario(bundled("column"), [*turn, "robots.R.velocity=[2.5, -0.05]"]).limits.v_max == 3.0
+    # A log's own copy of its scenario is read without the formation rules, as before them.
+    text = bundled("column").read_text().replace("velocity = [2.5, 0.0]", "velocity = [2.5, 0.06]")
+    text += "\n[limits]\nv_max = 3.0\nomega_max = 1.0\n"
+    assert scenario_from_text(text, "log", "column", check_formation=False).limits.v_max == 3.0
+
+
+def test_slot_heading_is_on_by_default_and_off_with_the_paper_rules() -> None:
+    assert load_scenario(bundled("column")).supervisor.slot_heading
+    assert not load_scenario(bundled("column"), ["supervisor.slot_heading=false"]).supervisor.slot_heading
+    assert not load_scenario(bundled("column"), ["supervisor.rules=paper"]).supervisor.slot_heading
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), ["supervisor.rules=paper", "supervisor.slot_heading=true"])
+    assert info.value.key == "supervisor.slot_heading"
 
 
 def test_a_step_too_long_for_a_boundary_layer_loop_is_rejected() -> None:

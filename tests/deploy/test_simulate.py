@@ -14,7 +14,7 @@ import pytest
 from formation.agents.geometry import sat
 from formation.agents.laws import sliding_surface
 from formation.analysis.log import read_run
-from formation.analysis.metrics import MODE_CODE
+from formation.analysis.metrics import MODE_CODE, slot_errors
 from formation.deploy.simulate import SimResult, simulate
 from tests.conftest import Cli, Fleet, scenario
 
@@ -257,3 +257,37 @@ def test_a_follower_whose_slot_is_just_safe_of_the_reference_settles_into_it() -
     result = simulate(scenario_from_text(scenario_toml(spec), "generated", "column2", controller="fl"))
     doc = result.summary()
     assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+
+
+def turning(
+    shape: str, robots: int, spacing: float, turn: float, *overrides: str, controller: str = "vss"
+) -> SimResult:
+    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.scenario import scenario_from_text
+
+    spec = FleetSpec(shape, robots, spacing, seed=3, lead_turn=turn, duration=300.0)
+    return simulate(scenario_from_text(scenario_toml(spec), "generated", shape, overrides, controller))
+
+
+@pytest.mark.parametrize(
+    ("shape", "turn", "controller"),
+    [("column", 0.03, "vss"), ("column", -0.03, "fl"), ("line", 0.05, "vss"), ("wedge", -0.04, "vss")],
+)
+def test_a_formation_on_a_lead_turn_settles_exactly_into_its_slots(shape: str, turn: float, controller: str) -> None:
+    # Tracking the reference itself would leave the followers metres off their slots on a turn (next test).
+    result = turning(shape, 4, 15.0, turn, controller=controller)
+    doc = result.summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+    for rid in result.trajectory.ids[1:]:
+        assert slot_errors(result.trajectory, rid)[1][-1] < 1e-3, rid
+
+
+def test_the_papers_vr_tracking_settles_off_the_slot_on_a_turn_by_the_chord() -> None:
+    """With the paper's VR tracking the follower's VR sits on the reference: on a circle of radius R its heading is
+    asin(l / R) off the reference's, so it lies 2 l sin(asin(l / R) / 2) from its slot l behind."""
+    radius, l = 2.5 / 0.02, 30.0
+    paper = turning("column", 2, l, 0.02, "supervisor.slot_heading=false")
+    expected = 2.0 * l * math.sin(0.5 * math.asin(l / radius))
+    assert slot_errors(paper.trajectory, "F1")[1][-1] == pytest.approx(expected, abs=0.01)
+    assert expected > 7.0
+    assert slot_errors(turning("column", 2, l, 0.02).trajectory, "F1")[1][-1] < 1e-3

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from formation.agents.geometry import desired_slot, rigid_velocity, slot_heading, slot_velocity, turning_reference
+from formation.agents.geometry import desired_slot, rigid_velocity, slot_angle, slot_velocity, turning_reference
 from formation.agents.laws import (
     FlGains,
     LeaderPoint,
@@ -75,6 +75,15 @@ class AgentConfig:
     max_age: float = DEFAULT_MAX_AGE
     neighbour_radius: float = -1.0
     """Override of `relevance` (negative: derived from the limits, the normal case)."""
+
+    @property
+    def slot_angle(self) -> float:
+        """From the reference's heading to this follower's on its slot while the formation keeps the lead velocity
+        (`geometry.slot_angle`): the formation's planned turn, not the reference's momentary one (a reference
+        slowed or steered by its safety layer does not swing every follower's target); 0 without a turn."""
+        if not self.supervisor.slot_heading:
+            return 0.0
+        return slot_angle(*self.lead_velocity, *self.offset)
 
     @property
     def relevance(self) -> float:
@@ -181,34 +190,30 @@ def peers_now(heard: tuple[Broadcast, ...], t: float) -> list[Peer]:
     return [predict(b, t) for b in heard]
 
 
-def vr_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
+def vr_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer, phi: float) -> Vec2:
     """VR tracking, in the configured law family, of the pose whose tracking puts the robot on its slot: the
-    reference itself, or on a turn the point `turning_reference` gives (the paper's VR would sit off the slot)."""
+    reference itself, or on a lead turn (phi = `cfg.slot_angle` != 0) the pose `turning_reference` gives (the
+    paper's VR would sit off the slot)."""
     r, l = cfg.offset
     u_r = (reference.v, reference.omega)
-    if not cfg.supervisor.slot_heading:
-        ref_pose = (reference.x, reference.y, reference.theta)
-        velocity = None
-    else:
-        ref_pose, velocity = turning_reference(reference.x, reference.y, reference.theta, *u_r, r, l)
+    ref_pose, velocity = turning_reference(reference.x, reference.y, reference.theta, *u_r, r, l, phi)
     if cfg.controller == "fl":
         return fl_vr(pose, ref_pose, u_r, r, l, cfg.fl, velocity)
     return vss_vr(pose, ref_pose, u_r, r, l, cfg.vss, velocity)
 
 
-def approach_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer) -> Vec2:
+def approach_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer, phi: float) -> Vec2:
     """The castor tracks the point D ahead of the slot (the VRR) along the slot's heading, moving with it: the
     control point then comes to the slot as the heading turns to the slot's own heading."""
     r, l = cfg.offset
     D = cfg.supervisor.body.D
     x_r, y_r, th_r, v_r, w_r = reference.x, reference.y, reference.theta, reference.v, reference.omega
-    if w_r == 0.0 or not cfg.supervisor.slot_heading:
+    if phi == 0.0:
         ahead = desired_slot(x_r, y_r, th_r, r, l - D)
         velocity = slot_velocity(x_r, y_r, th_r, v_r, w_r, r, l - D)
     else:
-        heading = slot_heading(th_r, v_r, w_r, r, l)
         x_s, y_s = desired_slot(x_r, y_r, th_r, r, l)
-        ahead = x_s + D * math.cos(heading), y_s + D * math.sin(heading)
+        ahead = x_s + D * math.cos(th_r + phi), y_s + D * math.sin(th_r + phi)
         velocity = rigid_velocity(x_r, y_r, th_r, v_r, w_r, ahead[0], ahead[1])
     if cfg.controller == "fl":
         return fl_point(pose, D, ahead, velocity, cfg.fl)
@@ -221,20 +226,22 @@ def tracking_command(
     pose: tuple[float, float, float],
     reference: Peer,
     theta_integral: float,
-    heading: float,
+    phi: float,
 ) -> Vec2:
-    """The command of a tracking mode (no conflict): approach, orientation (to the slot's heading) or VR tracking."""
+    """The command of a tracking mode (no conflict): approach, orientation (to the slot's heading, phi off the
+    reference's) or VR tracking."""
     if mode == "approach":
-        return approach_command(cfg, pose, reference)
+        return approach_command(cfg, pose, reference, phi)
     if mode == "orientation":
         # The paper does not say what v does while the heading is tracked. The robot keeps pace with the
         # reference along its own heading, v = v_r cos(e_theta) (backwards when facing away): turning on the
         # spot while the formation drives off would leave it behind, out of range of everyone.
         v = orientation_speed(reference, pose[2])
+        heading = reference.theta + phi if phi != 0.0 else reference.theta
         if cfg.controller == "fl":
             return v, fl_orientation(pose[2], heading, reference.omega, cfg.fl)
         return v, vss_orientation(pose[2], heading, reference.omega, theta_integral, cfg.orientation)
-    return vr_command(cfg, pose, reference)
+    return vr_command(cfg, pose, reference, phi)
 
 
 def mode_command(
@@ -340,8 +347,8 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         mode, (v, omega), reason = "hold", (0.0, 0.0), "reference not heard"
     else:
         r, l = cfg.offset
-        sh = cfg.supervisor.slot_heading
-        heading = slot_heading(reference.theta, reference.v, reference.omega, r, l) if sh else reference.theta
+        phi = cfg.slot_angle
+        heading = reference.theta + phi if phi != 0.0 else reference.theta
         e_theta = wrap_angle(pose[2] - heading)
         slot = desired_slot(reference.x, reference.y, reference.theta, r, l)
         distance = math.hypot(slot[0] - pose[0], slot[1] - pose[1])
@@ -350,7 +357,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
             events.append(_stuck_event(cfg, obs.t, progress, distance))
         track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance)
         integral = state.theta_integral if state.mode == "orientation" else 0.0
-        tracking = tracking_command(cfg, track, pose, reference, integral, heading)
+        tracking = tracking_command(cfg, track, pose, reference, integral, phi)
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.

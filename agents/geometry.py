@@ -45,32 +45,33 @@ def slot_velocity(
     return rigid_velocity(x_r, y_r, theta_r, v_r, omega_r, x_s, y_s)
 
 
-def slot_heading(theta_r: float, v_r: float, omega_r: float, r: float, l: float) -> float:
-    """The heading of a robot that keeps its slot: the direction the slot moves in (against it while the reference
-    reverses, as the reference itself does), which turns with the reference; theta_r without a turn."""
-    if omega_r == 0.0:
-        return theta_r
-    forward = -1.0 if v_r < 0.0 else 1.0
-    along, across = (v_r + omega_r * r) * forward, -omega_r * l * forward
+def slot_angle(v_lead: float, omega_lead: float, r: float, l: float) -> float:
+    """phi: from the reference's heading to the direction its slot moves in while the formation keeps the lead
+    velocity (against it while the lead reverses, as the reference itself does); 0 without a turn."""
+    if omega_lead == 0.0:
+        return 0.0
+    forward = -1.0 if v_lead < 0.0 else 1.0
+    along, across = (v_lead + omega_lead * r) * forward, -omega_lead * l * forward
     if along == 0.0 and across == 0.0:  # the slot sits still, at the centre of the turn
-        return theta_r
-    return theta_r + math.atan2(across, along)
+        return 0.0
+    return math.atan2(across, along)
 
 
 def turning_reference(
-    x_r: float, y_r: float, theta_r: float, v_r: float, omega_r: float, r: float, l: float
+    x_r: float, y_r: float, theta_r: float, v_r: float, omega_r: float, r: float, l: float, phi: float
 ) -> tuple[tuple[float, float, float], tuple[float, float]]:
-    """The pose and point velocity a VR law must track for follower i to sit on its slot while the reference turns.
+    """The pose and point velocity a VR law must track for follower i to sit on its slot with the heading
+    theta_r + phi (`slot_angle` of the lead's turn), the reference moving at (v_r, omega_r).
 
-    On a turn a robot on its slot has the slot's heading (`slot_heading`), not theta_r, so its VR lies off the
-    reference: tracking the reference itself would settle about l |phi| off the slot. The returned pose is where
-    that VR lies, with the slot's heading; it moves rigidly with the reference. Without a turn it is the
+    On a turn a robot on its slot heads theta_r + phi, not theta_r, so its VR lies off the reference: tracking the
+    reference itself would settle metres off the slot. The returned pose is where that VR lies, with that heading;
+    it is rigidly attached to the reference, so it moves with whatever the reference does. With phi = 0 it is the
     reference itself, unchanged to the bit (the paper's VR tracking).
     """
     c_r, s_r = math.cos(theta_r), math.sin(theta_r)
-    if omega_r == 0.0:
+    if phi == 0.0:
         return (x_r, y_r, theta_r), (v_r * c_r, v_r * s_r)
-    heading = slot_heading(theta_r, v_r, omega_r, r, l)
+    heading = theta_r + phi
     x_s, y_s = slot_point(x_r, y_r, c_r, s_r, r, l)
     x_q, y_q = vr_point(x_s, y_s, heading, r, l)
     return (x_q, y_q, heading), rigid_velocity(x_r, y_r, theta_r, v_r, omega_r, x_q, y_q)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from formation.agents.geometry import desired_slot, sat, tracking_error, turning_reference, vr_point
+from formation.agents.geometry import desired_slot, sat, slot_angle, tracking_error, turning_reference, vr_point
 from formation.agents.laws import (
     FlGains,
     LeaderPoint,
@@ -98,12 +98,13 @@ def test_both_vr_laws_keep_their_design_against_a_turning_reference(r: float, l:
     for _ in range(20):
         lead = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
         u_r = (float(rng.uniform(0.5, 3.0)), float(rng.choice([-1, 1]) * rng.uniform(0.01, 0.2)))
-        pose_q, velocity = turning_reference(*lead, *u_r, r, l)
+        phi = slot_angle(*u_r, r, l)
+        pose_q, velocity = turning_reference(*lead, *u_r, r, l, phi)
         pose_i = (pose_q[0] + rng.uniform(-20, 20), pose_q[1] + rng.uniform(-20, 20), pose_q[2] + rng.uniform(-1, 1))
         h = 1e-6
 
-        def virtual(t: float, lead: Pose = lead, u_r: Vec2 = u_r) -> Pose:
-            return turning_reference(*arc_step(*lead, *u_r, t), *u_r, r, l)[0]
+        def virtual(t: float, lead: Pose = lead, u_r: Vec2 = u_r, phi: float = phi) -> Pose:
+            return turning_reference(*arc_step(*lead, *u_r, t), *u_r, r, l, phi)[0]
 
         u = vss_vr(pose_i, pose_q, u_r, r, l, VSS, velocity)
         s = np.array(sliding_surface(pose_i, pose_q, r, l))

@@ -16,6 +16,7 @@ from formation.agents.laws import (
     LLGains,
     LLGeometry,
     OrientationGains,
+    ParkGains,
     Vec2,
     VssGains,
     fl_ll,
@@ -23,6 +24,7 @@ from formation.agents.laws import (
     fl_point,
     fl_vr,
     ll_geometry,
+    park,
     vss_ll,
     vss_orientation,
     vss_point,
@@ -70,6 +72,7 @@ class AgentConfig:
     limits: Limits = field(default_factory=Limits)
     safety: SafetyParams = field(default_factory=SafetyParams)
     progress: ProgressParams = field(default_factory=ProgressParams)
+    park: ParkGains = field(default_factory=ParkGains)
     tolerance: float = 0.5
     """Metres from its slot within which a follower is where it should be."""
     max_age: float = DEFAULT_MAX_AGE
@@ -81,9 +84,16 @@ class AgentConfig:
         """From the reference's heading to this follower's on its slot while the formation keeps the lead velocity
         (`geometry.slot_angle`): the formation's planned turn, not the reference's momentary one (a reference
         slowed or steered by its safety layer does not swing every follower's target); 0 without a turn."""
-        if not self.supervisor.slot_heading:
+        if not self.supervisor.slot_tracking:
             return 0.0
         return slot_angle(*self.lead_velocity, *self.offset)
+
+    @property
+    def parked(self) -> bool:
+        """This follower's slot stands still while the formation keeps the lead velocity: it parks there (`park`)."""
+        v, omega = self.lead_velocity
+        r, l = self.offset
+        return self.supervisor.slot_tracking and v + omega * r == 0.0 and omega * l == 0.0
 
     @property
     def relevance(self) -> float:
@@ -232,6 +242,9 @@ def tracking_command(
     reference's) or VR tracking."""
     if mode == "approach":
         return approach_command(cfg, pose, reference, phi)
+    if mode == "park":
+        r, l = cfg.offset
+        return park(pose, (*desired_slot(reference.x, reference.y, reference.theta, r, l), reference.theta), cfg.park)
     if mode == "orientation":
         # The paper does not say what v does while the heading is tracked. The robot keeps pace with the
         # reference along its own heading, v = v_r cos(e_theta) (backwards when facing away): turning on the
@@ -355,7 +368,8 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         progress = advance(cfg.progress, state.progress, obs.t, distance, cfg.tolerance)
         if progress.stuck != state.progress.stuck:
             events.append(_stuck_event(cfg, obs.t, progress, distance))
-        track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance)
+        parked = cfg.parked
+        track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance, parked)
         integral = state.theta_integral if state.mode == "orientation" else 0.0
         tracking = tracking_command(cfg, track, pose, reference, integral, phi)
         others = [p for p in peers if p.id != reference.id]
@@ -363,7 +377,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.
         motion = limits.scale(*tracking) if bounded else tracking
         sup_state, decision = decide(
-            cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t
+            cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t, parked
         )
         mode, leaders, reason = decision.mode, decision.leader_ids, decision.reason
         v, omega = mode_command(cfg, decision, pose, tracking)

@@ -62,6 +62,17 @@ class FlGains:
     k_ll: Vec2 = (0.6, 0.6)
 
 
+@dataclass(frozen=True, slots=True)
+class ParkGains:
+    """Parking at a slot that stands still (`park`): the distance's rate gamma, the bearing's k, the weight h of the
+    slot's heading in the Lyapunov function. Near the goal the bearings obey a' = -k a - gamma h t, t' = gamma a:
+    k = 2, gamma^2 h = 1 puts both poles at -1, faster than the distance's -gamma, so the heading settles first."""
+
+    gamma: float = 0.5
+    k: float = 2.0
+    h: float = 4.0
+
+
 # ---------------------------------------------------------------------------------------------
 # VR tracking
 
@@ -155,6 +166,33 @@ def fl_vr(
     w2 = vy_r - gains.k[1] * e_y
     # B_v^-1 = (1/l) [[-r s + l c, r c + l s], [-s, c]]
     return ((-r * s + l * c) * w1 + (r * c + l * s) * w2) / l, (-s * w1 + c * w2) / l
+
+
+PARK_NEAR = 1e-3
+"""Metres from the goal within which `park` stops using bearings (at 1e-13 m they are noise, and turned the robot)."""
+
+
+def park(pose_i: Pose, goal: Pose, gains: ParkGains) -> Vec2:
+    """Drive to a pose that stands still, heading included, by the Lyapunov law of Aicardi et al. (1995).
+
+    With e the distance to the goal, alpha the goal's bearing from the robot's heading and theta its bearing from the
+    goal's heading, e' = -v cos(alpha), alpha' = v sin(alpha) / e - omega, theta' = v sin(alpha) / e; the commands
+    v = gamma e cos(alpha), omega = k alpha + gamma cos(alpha) sin(alpha) (alpha + h theta) / alpha make
+    V = (e^2 + alpha^2 + h theta^2) / 2 decrease as -gamma e^2 cos(alpha)^2 - k alpha^2. VR tracking cannot do
+    this: its heading error decays at v_r / (|r| + l), not at all when the reference stands still.
+    """
+    dx, dy = goal[0] - pose_i[0], goal[1] - pose_i[1]
+    e = math.hypot(dx, dy)
+    if e < PARK_NEAR:
+        # On the goal the bearings are rounding noise: hold the distance along the heading, turn to the goal's.
+        c_i, s_i = math.cos(pose_i[2]), math.sin(pose_i[2])
+        return gains.gamma * (dx * c_i + dy * s_i), gains.k * wrap_angle(goal[2] - pose_i[2])
+    bearing = math.atan2(dy, dx)
+    alpha = wrap_angle(bearing - pose_i[2])
+    theta = wrap_angle(bearing - goal[2])
+    c = math.cos(alpha)
+    sinc = math.sin(alpha) / alpha if alpha != 0.0 else 1.0
+    return gains.gamma * e * c, gains.k * alpha + gains.gamma * c * sinc * (alpha + gains.h * theta)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -30,9 +30,10 @@ class SupervisorParams:
     approach: float = math.inf
     """Beyond this distance from its slot a robot approaches it by tracking the slot with its castor (mode
     `approach`), and VR tracking takes over within half of it. inf: never (the paper)."""
-    slot_heading: bool = True
+    slot_tracking: bool = True
     """On a lead turn, steer to the slot's own heading and track the VR pose that keeps the robot on its slot
-    (`geometry.turning_reference`); False: the paper's VR tracking of the reference, which settles off the slot."""
+    (`geometry.turning_reference`), and park at a slot that stands still (`laws.park`); False: the paper's VR
+    tracking of the reference, which settles off the slot on a turn and short of it by a still reference."""
 
 
 APPROACH_ALIGNED = math.radians(20.0)
@@ -103,9 +104,13 @@ class Decision:
 _VR_DECISION = Decision("vr", "no conflict")
 
 
-def tracking_mode(params: SupervisorParams, previous: str, e_theta: float, slot_distance: float) -> str:
-    """The mode with no conflict: `approach` far from the slot (with hysteresis), else orientation tracking while
-    |e_theta| is large (with hysteresis), else VR tracking."""
+def tracking_mode(
+    params: SupervisorParams, previous: str, e_theta: float, slot_distance: float, parked: bool = False
+) -> str:
+    """The mode with no conflict: `park` at a slot that stands still; `approach` far from the slot (with hysteresis),
+    else orientation tracking while |e_theta| is large (with hysteresis), else VR tracking."""
+    if parked:
+        return "park"
     far = params.approach
     abs_e = abs(e_theta)
     # The approach ends near the slot with the heading aligned: VR tracking then starts where it converges fast.
@@ -122,6 +127,8 @@ def _tracking(
     """No conflict: the tracking mode decided for this tick."""
     if mode == "approach":
         decision = Decision("approach", f"{slot_distance:.1f} m from the slot")
+    elif mode == "park":
+        decision = Decision("park", "the slot stands still")
     elif mode == "orientation":
         decision = Decision("orientation", f"heading error {math.degrees(e_theta):.0f} deg")
     else:
@@ -171,6 +178,7 @@ def decide(
     e_theta: float,
     tracking_command: Vec2,
     t: float = 0.0,
+    parked: bool = False,
 ) -> tuple[SupervisorState, Decision]:
     """One supervisor step for a follower at time t. `peers` excludes the reference.
 
@@ -220,7 +228,7 @@ def decide(
     conflict_ids = tuple(peer.id for _, peer in conflicts)
 
     slot_distance = math.hypot(slot_x - x, slot_y - y)
-    mode = tracking_mode(params, state.mode, e_theta, slot_distance)
+    mode = tracking_mode(params, state.mode, e_theta, slot_distance, parked)
     if not conflicts and state.mode != "ll_rear":
         return _tracking(params, state, mode, e_theta, slot_distance, t)
 

@@ -39,6 +39,7 @@ MODE_COLOURS: dict[str, tuple[float, float, float]] = {
     "hold": (0.50, 0.50, 0.50),
     "failed": (0.15, 0.15, 0.15),
     "approach": (0.10, 0.65, 0.75),
+    "park": (0.55, 0.40, 0.15),
 }
 assert set(MODE_COLOURS) == set(MODES)
 LOG_LEVELS = {"contact": 4, "unsafe": 3, "nonfinite_command": 4}

@@ -16,6 +16,8 @@ reference lost: a fleet that split by range while forming).
 
 With --turning the leader also turns, at a rate drawn (last, so the other draws stay those of the same seed)
 uniformly within +-omega_f: the largest rate at most omega_max / 2 at which every slot moves within 0.9 v_max.
+With --parked the leader stands still (the motors as drawn for the drawn lead speed): every slot stands still
+and the followers park there (`laws.park`).
 """
 
 from __future__ import annotations
@@ -54,13 +56,13 @@ def turn_bound(offsets: list[tuple[float, float]], lead: float, v_max: float, om
     return low
 
 
-def trial(job: tuple[int, list[str], list[str], bool]) -> dict[str, Any]:
+def trial(job: tuple[int, list[str], list[str], bool, bool]) -> dict[str, Any]:
     from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml, slots
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
     from formation.protocol.messages import MODES
 
-    seed, overrides, faults, turning = job
+    seed, overrides, faults, turning, parked = job
     rng = np.random.default_rng(np.random.SeedSequence([2026, seed]))
     shape = SHAPES[int(rng.integers(len(SHAPES)))]
     robots = int(rng.integers(2, 13))
@@ -76,7 +78,7 @@ def trial(job: tuple[int, list[str], list[str], bool]) -> dict[str, Any]:
         bound = turn_bound(slots(shape, robots - 1, spacing), lead, v_max, omega_max)
         turn = round(float(rng.uniform(-1.0, 1.0)) * bound, 4)
     spec = FleetSpec(
-        shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=lead,
+        shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=0.0 if parked else lead,
         range=comm_range, duration=600.0, assign=assign, lead_turn=turn,
     )  # fmt: skip
     scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)
@@ -108,10 +110,14 @@ def main() -> int:
     parser.add_argument("--fault", action="append", default=[], help="channel fault for every trial")
     parser.add_argument("--json", help="write every trial's result here")
     parser.add_argument("--turning", action="store_true", help="the leader turns too (see above)")
+    parser.add_argument("--parked", action="store_true", help="the leader stands still (see above)")
     args = parser.parse_args()
+    if args.turning and args.parked:
+        parser.error("--turning and --parked: a leader that turns on the spot is neither")
     started = time.perf_counter()
     jobs = [
-        (seed, args.set, args.fault, args.turning) for seed in range(args.first_seed, args.first_seed + args.trials)
+        (seed, args.set, args.fault, args.turning, args.parked)
+        for seed in range(args.first_seed, args.first_seed + args.trials)
     ]
     results = run_trials(trial, jobs, args.jobs)
     for law in ("vss", "fl"):

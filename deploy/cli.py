@@ -509,6 +509,10 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     if not args.spacing > 0:
         raise ScenarioError("--spacing", "S", f"must be > 0, got {args.spacing:g}")
     v_max, omega_max = args.limits if args.limits else (None, 1.0)
+    if v_max is None and not args.lead_speed > 0:
+        raise ScenarioError(
+            "--limits", "V W", f"are needed with --lead-speed {args.lead_speed:g} (v_max defaults to twice it)"
+        )
     body = Body()
     if args.body:
         D, d, delta = args.body

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from formation.agents.geometry import slot_point, slot_velocity
-from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
+from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
 from formation.protocol.body import Body
@@ -306,7 +306,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         raise ScenarioError("--assign", "assign", f"must be 'nearest' or 'random', got {spec.assign!r}")
     v_max = 2.0 * spec.lead_speed if spec.v_max is None else spec.v_max
     _turn_within_limits(spec, offsets, v_max)
-    vss, orientation, ll, fl, body = VssGains(), OrientationGains(), LLGains(), FlGains(), spec.body
+    vss, orientation, ll, fl, park, body = VssGains(), OrientationGains(), LLGains(), FlGains(), ParkGains(), spec.body
     sup, safety = SupervisorParams(), SafetyParams()
     name = spec.name or f"{spec.shape}{spec.robots}"
     lines = [
@@ -332,7 +332,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         f"lookahead = {sup.lookahead!r}",
         f"min_dwell = {sup.min_dwell!r}",
         f"approach = {spec.approach!r}",
-        f"slot_heading = {str(sup.slot_heading).lower()}",
+        f"slot_tracking = {str(sup.slot_tracking).lower()}",
         "",
         "[safety]",
         f"enabled = {str(safety.enabled).lower()}",
@@ -365,6 +365,11 @@ def scenario_toml(spec: FleetSpec) -> str:
         f"k = {_vector(fl.k)}",
         f"k_theta = {fl.k_theta!r}",
         f"k_ll = {_vector(fl.k_ll)}",
+        "",
+        "[gains.park]",
+        f"gamma = {park.gamma!r}",
+        f"k = {park.k!r}",
+        f"h = {park.h!r}",
         "",
         "[[robots]]",
         'id = "R"',

@@ -18,7 +18,7 @@ from typing import Any
 
 from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
 from formation.agents.geometry import slot_point, slot_velocity
-from formation.agents.laws import FlGains, LLGains, OrientationGains, VssGains
+from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
@@ -35,6 +35,7 @@ RULES = ("extended", "paper")
 """`supervisor.rules`: "paper" turns every extension of the supervisor off (docs/reactive.md)."""
 # Defaults come from the dataclasses themselves, so each default lives in one place.
 _SUPERVISOR, _VSS, _ORIENTATION, _LL, _FL = SupervisorParams(), VssGains(), OrientationGains(), LLGains(), FlGains()
+_PARK = ParkGains()
 _PERTURBATION, _CHANNEL, _SAFETY, _PROGRESS = Perturbation(robot=""), ChannelParams(), SafetyParams(), ProgressParams()
 
 
@@ -90,6 +91,7 @@ class Scenario:
     robots: tuple[RobotSpec, ...]
     document: dict[str, Any]
     faults: tuple[Fault, ...] = ()
+    park: ParkGains = _PARK
 
     @property
     def process_faults(self) -> tuple[Fault, ...]:
@@ -140,6 +142,7 @@ class Scenario:
             limits=self.limits,
             safety=self.safety,
             progress=self.progress,
+            park=self.park,
             tolerance=self.run.tolerance,
             max_age=self.max_age,
         )
@@ -257,7 +260,7 @@ exit at the entry angle ("until aligned"): the supervisor of Section 4.2 alone."
 def _supervisor(t: Table, body: Body) -> SupervisorParams:
     rules = t.string("rules", RULES[0], choices=RULES)
     if rules == "paper":
-        for name in (*PAPER_RULES, "orientation_exit_deg", "approach", "slot_heading"):
+        for name in (*PAPER_RULES, "orientation_exit_deg", "approach", "slot_tracking"):
             if t.has(name):
                 raise t.fail(name, "cannot be set with rules = 'paper' (which turns every extension off)")
     enter = t.number(
@@ -281,7 +284,7 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
         lookahead=t.number("lookahead", defaults["lookahead"], low=0.0),
         min_dwell=t.number("min_dwell", defaults["min_dwell"], low=0.0),
         approach=t.number("approach", _SUPERVISOR.approach, low=0.0, strict_low=True, finite=False),
-        slot_heading=t.boolean("slot_heading", rules != "paper"),
+        slot_tracking=t.boolean("slot_tracking", rules != "paper"),
     )
     t.finish()
     return params
@@ -367,6 +370,14 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
             k_ll=_pair(t.vector("k_ll", 2, _FL.k_ll, low=0.0)),
         ),
     )
+    park = _with_finish(
+        gains.table("park"),
+        lambda t: ParkGains(
+            gamma=t.number("gamma", _PARK.gamma, low=0.0, strict_low=True),
+            k=t.number("k", _PARK.k, low=0.0, strict_low=True),
+            h=t.number("h", _PARK.h, low=0.0, strict_low=True),
+        ),
+    )
     gains.finish()
 
     limits_t = top.table("limits")
@@ -379,7 +390,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
     if check_formation:
         _formation_is_safe(robots, body, source)
         _slots_within_limits(robots, limits, source)
-    _sampled_loops_converge(run.dt, vss, orientation, ll, fl, source)
+    _sampled_loops_converge(run.dt, vss, orientation, ll, fl, park, source)
     ids = {r.id for r in robots}
 
     chan = top.table("channel")
@@ -432,6 +443,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         robots=robots,
         document=copy.deepcopy(doc),
         faults=faults,
+        park=park,
     )
 
 
@@ -556,7 +568,7 @@ def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: st
 
 
 def _sampled_loops_converge(
-    dt: float, vss: VssGains, orientation: OrientationGains, ll: LLGains, fl: FlGains, source: str
+    dt: float, vss: VssGains, orientation: OrientationGains, ll: LLGains, fl: FlGains, park: ParkGains, source: str
 ) -> None:
     """Each law is first order inside its boundary layer, with slope k: the sampled loop's factor 1 - k dt must
     stay in (0, 1), or the discrete loop overshoots its surface every tick (docs/derivations.md, "Time step")."""
@@ -565,6 +577,7 @@ def _sampled_loops_converge(
         "gains.orientation": orientation.eta2 + orientation.eta1 / orientation.epsilon,
         "gains.ll": max(ll.Lambda[i] + ll.H[i] / ll.epsilon for i in range(2)),
         "gains.fl": max(*fl.k, fl.k_theta, *fl.k_ll),
+        "gains.park": max(park.gamma, park.k),
     }
     for key, slope in slopes.items():
         if slope * dt >= 1.0:

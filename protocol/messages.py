@@ -8,10 +8,12 @@ from formation.protocol.frozen import fast_frozen_inits
 
 MODES = (
     "vr", "orientation", "ll_reference", "ll_follower", "ll_rear", "ll_safe", "lead", "hold", "failed", "approach",
+    "park",
 )  # fmt: skip
 """Modes a robot reports: the paper's six, plus `lead` (the reference robot), `hold` (no data, v = 0),
 `failed`, which only the world reports, for a robot it considers dead (stopped, an obstacle to the rest),
-and `approach` (far from its slot, the robot tracks it with its castor: docs/reactive.md)."""
+`approach` (far from its slot, the robot tracks it with its castor: docs/reactive.md) and `park` (its slot
+stands still: a parking law brings it there, heading included). New modes go last: logs store their indices."""
 CLOCKS = ("lockstep", "realtime")
 """How the world's ticks advance: when every live robot has answered, or with the wall clock."""
 

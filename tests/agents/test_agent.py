@@ -169,3 +169,18 @@ def test_the_supervisor_predicts_with_the_command_the_motors_allow() -> None:
         out = agent_step(cfg, AgentState(), Observation("F2", 1, 0.0, 30.0, 0.0, 0.0, (R, F1)))
         modes[v_max] = out.command.mode
     assert modes == {"inf": "ll_follower", "3.0": "vr"}
+
+
+def test_a_follower_parks_only_where_its_slot_stands_still() -> None:
+    """A slot stands still when the lead stands still, or when it lies at the centre of the lead's turn
+    (l = 0, r = -v / omega); the paper's rules never park."""
+    from dataclasses import replace
+
+    cfg = scenario("column").agent_config("F1")
+    assert not cfg.parked
+    assert replace(cfg, lead_velocity=(0.0, 0.0)).parked
+    assert replace(cfg, lead_velocity=(2.0, 0.1), offset=(-20.0, 0.0)).parked
+    assert not replace(cfg, lead_velocity=(2.0, 0.1), offset=(-20.0, 1.0)).parked
+    assert not replace(
+        replace(cfg, lead_velocity=(0.0, 0.0)), supervisor=scenario("column", "supervisor.rules=paper").supervisor
+    ).parked

@@ -13,19 +13,21 @@ from formation.agents.laws import (
     LeaderPoint,
     LLGains,
     OrientationGains,
+    ParkGains,
     Pose,
     Vec2,
     VssGains,
     fl_ll,
     fl_vr,
     ll_geometry,
+    park,
     sliding_surface,
     vss_ll,
     vss_orientation,
     vss_vr,
 )
 from formation.protocol.errors import ControlError
-from formation.protocol.unicycle import arc_step
+from formation.protocol.unicycle import arc_step, wrap_angle
 
 VSS = VssGains()
 
@@ -270,3 +272,46 @@ def test_castor_on_a_leader_gives_a_finite_command() -> None:
     leader = LeaderPoint("L1", 3.0, 0.0, 1.0, 0.0)
     geom = ll_geometry((0.0, 0.0, 0.0), leader, LeaderPoint("L2", 3.0, 5.0, 0.0, 0.0), 3.0)
     assert all(math.isfinite(c) for c in vss_ll(geom, (11.3, 2.0), LLGains()))
+
+
+def park_lyapunov(pose: Pose, goal: Pose, gains: ParkGains) -> float:
+    e = math.hypot(goal[0] - pose[0], goal[1] - pose[1])
+    bearing = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
+    alpha, theta = wrap_angle(bearing - pose[2]), wrap_angle(bearing - goal[2])
+    return 0.5 * (e * e + alpha * alpha + gains.h * theta * theta)
+
+
+def test_park_makes_its_lyapunov_function_decrease_as_derived() -> None:
+    """dV/dt by central differences along the commanded arc equals -gamma e^2 cos(alpha)^2 - k alpha^2."""
+    gains, rng, h = ParkGains(), np.random.default_rng(3), 1e-6
+    for _ in range(200):
+        goal = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
+        pose = (float(rng.uniform(-80, 80)), float(rng.uniform(-80, 80)), float(rng.uniform(-math.pi, math.pi)))
+        e = math.hypot(goal[0] - pose[0], goal[1] - pose[1])
+        alpha = wrap_angle(math.atan2(goal[1] - pose[1], goal[0] - pose[0]) - pose[2])
+        if abs(abs(alpha) - math.pi) < 1e-3 or e < 1.0:
+            continue  # the bearing's wrap: V is discontinuous there
+        u = park(pose, goal, gains)
+        rate = (
+            park_lyapunov(arc_step(*pose, *u, h), goal, gains) - park_lyapunov(arc_step(*pose, *u, -h), goal, gains)
+        ) / (2 * h)
+        expected = -gains.gamma * e * e * math.cos(alpha) ** 2 - gains.k * alpha * alpha
+        assert rate == pytest.approx(expected, rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_park_brings_a_sampled_robot_within_bounded_motors_to_the_pose_and_keeps_it_there(seed: int) -> None:
+    # Scaled into 5 m/s and 1 rad/s as a bounded robot's command is, at dt = 0.05 s, from anywhere 115 m around.
+    gains, rng = ParkGains(), np.random.default_rng(seed)
+    for _ in range(10):
+        goal = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
+        pose = (float(rng.uniform(-80, 80)), float(rng.uniform(-80, 80)), float(rng.uniform(-math.pi, math.pi)))
+        worst_late = 0.0
+        for step in range(int(200 / 0.05)):
+            v, w = park(pose, goal, gains)
+            f = max(1.0, abs(v) / 5.0, abs(w) / 1.0)
+            pose = arc_step(*pose, v / f, w / f, 0.05)
+            if step * 0.05 >= 120.0:
+                miss = math.hypot(pose[0] - goal[0], pose[1] - goal[1]) + abs(wrap_angle(pose[2] - goal[2]))
+                worst_late = max(worst_late, miss)
+        assert worst_late < 1e-6

@@ -93,6 +93,9 @@ def test_the_command_writes_a_file_that_simulate_runs(cli: Cli, tmp_path: Path) 
     flat = cli("scenario", "--shape", "column", "--robots", "3", "--spacing", "20", "--body", "0", "1", "0.3",
                "--out", str(tmp_path / "y.toml"))  # fmt: skip
     assert flat.returncode == 2 and "--body" in flat.stderr and flat.stderr.count("\n") == 1
+    parked = cli("scenario", "--shape", "wedge", "--robots", "5", "--spacing", "15", "--lead-speed", "0",
+                 "--out", str(tmp_path / "p.toml"))  # fmt: skip
+    assert parked.returncode == 2 and parked.stderr.startswith("formation: error: --limits")
     turn = tmp_path / "turn.toml"
     made = cli("scenario", "--shape", "wedge", "--robots", "5", "--spacing", "15", "--lead-turn", "0.05",
                "--out", str(turn))  # fmt: skip

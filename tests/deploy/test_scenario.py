@@ -246,13 +246,23 @@ def test_a_slot_that_moves_faster_than_the_motors_on_the_lead_turn_is_rejected()
     assert scenario_from_text(text, "log", "column", check_formation=False).limits.v_max == 3.0
 
 
-def test_slot_heading_is_on_by_default_and_off_with_the_paper_rules() -> None:
-    assert load_scenario(bundled("column")).supervisor.slot_heading
-    assert not load_scenario(bundled("column"), ["supervisor.slot_heading=false"]).supervisor.slot_heading
-    assert not load_scenario(bundled("column"), ["supervisor.rules=paper"]).supervisor.slot_heading
+def test_slot_tracking_is_on_by_default_and_off_with_the_paper_rules() -> None:
+    assert load_scenario(bundled("column")).supervisor.slot_tracking
+    assert not load_scenario(bundled("column"), ["supervisor.slot_tracking=false"]).supervisor.slot_tracking
+    assert not load_scenario(bundled("column"), ["supervisor.rules=paper"]).supervisor.slot_tracking
     with pytest.raises(ScenarioError) as info:
-        load_scenario(bundled("column"), ["supervisor.rules=paper", "supervisor.slot_heading=true"])
-    assert info.value.key == "supervisor.slot_heading"
+        load_scenario(bundled("column"), ["supervisor.rules=paper", "supervisor.slot_tracking=true"])
+    assert info.value.key == "supervisor.slot_tracking"
+
+
+def test_park_gains_are_read_and_their_sampled_loop_checked() -> None:
+    assert load_scenario(bundled("column"), ["gains.park.k=3.0"]).park.k == 3.0
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), ["gains.park.k=150"])
+    assert info.value.key == "run.dt" and "gains.park" in info.value.problem
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), ["gains.park.gamma=0"])
+    assert info.value.key == "gains.park.gamma"
 
 
 def test_a_step_too_long_for_a_boundary_layer_loop_is_rejected() -> None:

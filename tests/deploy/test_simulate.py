@@ -286,8 +286,25 @@ def test_the_papers_vr_tracking_settles_off_the_slot_on_a_turn_by_the_chord() ->
     """With the paper's VR tracking the follower's VR sits on the reference: on a circle of radius R its heading is
     asin(l / R) off the reference's, so it lies 2 l sin(asin(l / R) / 2) from its slot l behind."""
     radius, l = 2.5 / 0.02, 30.0
-    paper = turning("column", 2, l, 0.02, "supervisor.slot_heading=false")
+    paper = turning("column", 2, l, 0.02, "supervisor.slot_tracking=false")
     expected = 2.0 * l * math.sin(0.5 * math.asin(l / radius))
     assert slot_errors(paper.trajectory, "F1")[1][-1] == pytest.approx(expected, abs=0.01)
     assert expected > 7.0
     assert slot_errors(turning("column", 2, l, 0.02).trajectory, "F1")[1][-1] < 1e-3
+
+
+@pytest.mark.parametrize("shape", ["wedge", "grid", "line"])
+def test_a_formation_around_a_parked_leader_parks_in_its_slots(shape: str) -> None:
+    # VR tracking's heading error would not decay at all with the reference standing still (docs/fleets.md).
+    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.scenario import scenario_from_text
+
+    spec = FleetSpec(shape, 5, 15.0, seed=2, v_max=5.0, lead_speed=0.0, duration=120.0)
+    result = simulate(scenario_from_text(scenario_toml(spec), "generated", shape))
+    doc = result.summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+    for rid in result.trajectory.ids[1:]:
+        assert "park" in doc["robots"][rid]["modes_used"]
+        assert slot_errors(result.trajectory, rid)[1][-1] < 1e-3, rid
+        heading = slot_errors(result.trajectory, rid)[0][-1, 2]
+        assert abs(heading) < 1e-3, rid

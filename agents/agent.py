@@ -90,10 +90,9 @@ class AgentConfig:
 
     @property
     def parked(self) -> bool:
-        """This follower's slot stands still while the formation keeps the lead velocity: it parks there (`park`)."""
-        v, omega = self.lead_velocity
-        r, l = self.offset
-        return self.supervisor.slot_tracking and v + omega * r == 0.0 and omega * l == 0.0
+        """The lead velocity is zero, so every slot stands still: the followers park there (`park`). A slot at the
+        centre of a lead turn stands still too, but its heading turns: it is left to VR tracking."""
+        return self.supervisor.slot_tracking and self.lead_velocity == (0.0, 0.0)
 
     @property
     def relevance(self) -> float:
@@ -237,6 +236,7 @@ def tracking_command(
     reference: Peer,
     theta_integral: float,
     phi: float,
+    heading: float,
 ) -> Vec2:
     """The command of a tracking mode (no conflict): approach, orientation (to the slot's heading, phi off the
     reference's) or VR tracking."""
@@ -246,11 +246,16 @@ def tracking_command(
         r, l = cfg.offset
         return park(pose, (*desired_slot(reference.x, reference.y, reference.theta, r, l), reference.theta), cfg.park)
     if mode == "orientation":
-        # The paper does not say what v does while the heading is tracked. The robot keeps pace with the
-        # reference along its own heading, v = v_r cos(e_theta) (backwards when facing away): turning on the
+        # The paper does not say what v does while the heading is tracked. The robot keeps pace with its slot
+        # along its own heading, v = v_r cos(e_theta) without a turn (backwards when facing away): turning on the
         # spot while the formation drives off would leave it behind, out of range of everyone.
-        v = orientation_speed(reference, pose[2])
-        heading = reference.theta + phi if phi != 0.0 else reference.theta
+        if phi == 0.0:
+            v = orientation_speed(reference, pose[2])
+        else:
+            r, l = cfg.offset
+            x_s, y_s = desired_slot(reference.x, reference.y, reference.theta, r, l)
+            vx, vy = rigid_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, x_s, y_s)
+            v = vx * math.cos(pose[2]) + vy * math.sin(pose[2])
         if cfg.controller == "fl":
             return v, fl_orientation(pose[2], heading, reference.omega, cfg.fl)
         return v, vss_orientation(pose[2], heading, reference.omega, theta_integral, cfg.orientation)
@@ -371,7 +376,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         parked = cfg.parked
         track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance, parked)
         integral = state.theta_integral if state.mode == "orientation" else 0.0
-        tracking = tracking_command(cfg, track, pose, reference, integral, phi)
+        tracking = tracking_command(cfg, track, pose, reference, integral, phi, heading)
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.

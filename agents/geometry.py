@@ -45,13 +45,18 @@ def slot_velocity(
     return rigid_velocity(x_r, y_r, theta_r, v_r, omega_r, x_s, y_s)
 
 
+def slot_speed(v_lead: float, omega_lead: float, r: float, l: float) -> float:
+    """How fast the slot at (r, l) moves while the formation keeps the lead velocity: |(v + omega r, -omega l)|."""
+    return math.hypot(v_lead + omega_lead * r, omega_lead * l)
+
+
 def slot_angle(v_lead: float, omega_lead: float, r: float, l: float) -> float:
     """phi: from the reference's heading to the direction its slot moves in while the formation keeps the lead
-    velocity (against it while the lead reverses, as the reference itself does); 0 without a turn."""
+    velocity, so that a follower on its slot drives forwards; 0 for a lead driving straight ahead (the paper's
+    case, unchanged to the bit), pi for one reversing straight, and 0 where the slot stands still."""
     if omega_lead == 0.0:
-        return 0.0
-    forward = -1.0 if v_lead < 0.0 else 1.0
-    along, across = (v_lead + omega_lead * r) * forward, -omega_lead * l * forward
+        return 0.0 if v_lead >= 0.0 else math.pi
+    along, across = v_lead + omega_lead * r, -omega_lead * l
     if along == 0.0 and across == 0.0:  # the slot sits still, at the centre of the turn
         return 0.0
     return math.atan2(across, along)

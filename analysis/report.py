@@ -27,6 +27,7 @@ from formation.analysis.metrics import (
 from formation.protocol.collector import collector_paused
 from formation.protocol.errors import InputError, ScenarioError
 from formation.protocol.stats import percentiles
+from formation.protocol.unicycle import wrap_angle
 
 
 class IncompleteLogError(InputError):
@@ -192,9 +193,12 @@ def _analyze(path: str | Path, window: tuple[float, float] | None) -> dict[str, 
     return doc
 
 
-def steady_state(traj: Trajectory, window: tuple[float, float] | None) -> dict[str, dict[str, dict[str, float]]]:
+def steady_state(
+    traj: Trajectory, window: tuple[float, float] | None, slot_angles: dict[str, float] | None = None
+) -> dict[str, dict[str, dict[str, float]]]:
     """Per follower and axis: `steady_stats` (the summary's steady-state means and amplitudes) plus the ideal
-    value, the slot offset turned by the reference heading, averaged over the same ticks."""
+    value, the slot offset turned by the reference heading, averaged over the same ticks; the ideal heading
+    difference is -phi, the follower's `slot_angle` (0 unless the lead turns)."""
     out: dict[str, dict[str, dict[str, float]]] = {}
     rows = np.arange(len(traj.ticks))
     for rid, (r, l) in traj.offsets.items():
@@ -202,7 +206,8 @@ def steady_state(traj: Trajectory, window: tuple[float, float] | None) -> dict[s
         ref_theta = traj.poses[rows, traj.reference, 2][sel]
         # The slot relative to the reference: dx = x_r - x_slot, dy = y_r - y_slot.
         sx, sy = slot_point(0.0, 0.0, np.cos(ref_theta), np.sin(ref_theta), r, l)
-        ideal = {"dx": -float(np.mean(sx)), "dy": -float(np.mean(sy)), "dtheta": 0.0}
+        phi = (slot_angles or {}).get(rid, 0.0)
+        ideal = {"dx": -float(np.mean(sx)), "dy": -float(np.mean(sy)), "dtheta": float(wrap_angle(-phi))}
         stats = steady_stats(traj, rid, window)
         out[rid] = {axis: {**stats[axis], "ideal": ideal[axis]} for axis in AXES}
     return out
@@ -214,7 +219,8 @@ def compare(a: str | Path, b: str | Path, window: tuple[float, float] | None = N
     for path in (a, b):
         log = read_run(path)
         scenario = scenario_from_log(log)
-        runs.append((scenario, steady_state(trajectory(log, scenario), window)))
+        angles = {r.id: scenario.agent_config(r.id).slot_angle for r in scenario.followers}
+        runs.append((scenario, steady_state(trajectory(log, scenario), window, angles)))
     rows = []
     for rid in runs[0][1]:
         if rid not in runs[1][1]:

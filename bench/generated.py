@@ -41,12 +41,10 @@ FL_SHAPES = ("column", "wedge", "circle")
 
 def turn_bound(offsets: list[tuple[float, float]], lead: float, v_max: float, omega_max: float) -> float:
     """The largest turn rate (either way, at most omega_max / 2) at which every slot moves within 0.9 v_max."""
-    from formation.agents.geometry import slot_velocity
+    from formation.agents.geometry import slot_speed
 
     def fits(w: float) -> bool:
-        return all(
-            math.hypot(*slot_velocity(0.0, 0.0, 0.0, lead, s * w, *o)) <= 0.9 * v_max for o in offsets for s in (1, -1)
-        )
+        return all(slot_speed(lead, s * w, *o) <= 0.9 * v_max for o in offsets for s in (1, -1))
 
     low, high = 0.0, 0.5 * omega_max
     if fits(high):

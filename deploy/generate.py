@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from formation.agents.geometry import slot_point, slot_velocity
+from formation.agents.geometry import slot_point, slot_speed
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
@@ -278,7 +278,7 @@ def _turn_within_limits(spec: FleetSpec, offsets: Sequence[tuple[float, float]],
         raise ScenarioError(
             "--lead-turn", "W", f"{abs(spec.lead_turn):g} rad/s is above omega_max = {spec.omega_max:g} rad/s"
         )
-    fastest = max(math.hypot(*slot_velocity(0.0, 0.0, 0.0, spec.lead_speed, spec.lead_turn, *o)) for o in offsets)
+    fastest = max(slot_speed(spec.lead_speed, spec.lead_turn, *o) for o in offsets)
     if fastest > v_max:
         raise ScenarioError(
             "--lead-turn", "W", f"{spec.lead_turn:g} rad/s moves the outermost slot at {fastest:.3g} m/s, above "

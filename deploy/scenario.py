@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
-from formation.agents.geometry import slot_point, slot_velocity
+from formation.agents.geometry import slot_point, slot_speed
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
@@ -559,7 +559,7 @@ def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: st
     for robot in robots:
         if robot.role != "follower":
             continue
-        speed = math.hypot(*slot_velocity(0.0, 0.0, 0.0, v, omega, *robot.offset))
+        speed = slot_speed(v, omega, *robot.offset)
         if speed > limits.v_max:
             raise ScenarioError(
                 source, f"robots[{robot.id}].offset", f"puts its slot where it moves at {speed:.3g} m/s on the lead "
@@ -577,7 +577,7 @@ def _sampled_loops_converge(
         "gains.orientation": orientation.eta2 + orientation.eta1 / orientation.epsilon,
         "gains.ll": max(ll.Lambda[i] + ll.H[i] / ll.epsilon for i in range(2)),
         "gains.fl": max(*fl.k, fl.k_theta, *fl.k_ll),
-        "gains.park": max(park.gamma, park.k),
+        "gains.park": max(park.gamma, park.k, park.gamma * math.sqrt(park.h)),
     }
     for key, slope in slopes.items():
         if slope * dt >= 1.0:

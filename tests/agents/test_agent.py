@@ -171,16 +171,47 @@ def test_the_supervisor_predicts_with_the_command_the_motors_allow() -> None:
     assert modes == {"inf": "ll_follower", "3.0": "vr"}
 
 
-def test_a_follower_parks_only_where_its_slot_stands_still() -> None:
-    """A slot stands still when the lead stands still, or when it lies at the centre of the lead's turn
-    (l = 0, r = -v / omega); the paper's rules never park."""
+def test_a_follower_parks_only_when_the_lead_stands_still() -> None:
+    """Every slot stands still then; a slot at the centre of a lead turn (l = 0, r = -v / omega) stands still too,
+    but its heading turns, so it is left to VR tracking; the paper's rules never park."""
     from dataclasses import replace
 
     cfg = scenario("column").agent_config("F1")
     assert not cfg.parked
     assert replace(cfg, lead_velocity=(0.0, 0.0)).parked
-    assert replace(cfg, lead_velocity=(2.0, 0.1), offset=(-20.0, 0.0)).parked
-    assert not replace(cfg, lead_velocity=(2.0, 0.1), offset=(-20.0, 1.0)).parked
+    assert not replace(cfg, lead_velocity=(2.0, 0.1), offset=(-20.0, 0.0)).parked
     assert not replace(
         replace(cfg, lead_velocity=(0.0, 0.0)), supervisor=scenario("column", "supervisor.rules=paper").supervisor
     ).parked
+
+
+def test_the_slot_angle_comes_from_the_planned_lead_turn_not_the_references_momentary_one() -> None:
+    """A reference that turns for a moment (its safety layer steering it) leaves the followers of a straight plan on
+    the paper's VR tracking, to the bit; with a turning plan the same broadcast is tracked by the slot's heading."""
+    from dataclasses import replace
+
+    straight = scenario("column").agent_config("F1")
+    paper = replace(straight, supervisor=replace(straight.supervisor, slot_tracking=False))
+    turning = replace(straight, lead_velocity=(2.5, 0.05))
+    ref = Broadcast("R", 10, 0.1, 100.0, 0.0, 0.3, 1.2, 0.4, 0, "lead", (), None, True, False)
+    obs = Observation("F1", 10, 0.1, 70.0, -10.0, 0.2, (ref,))
+    commands = [agent_step(cfg, AgentState(), obs).command for cfg in (straight, paper, turning)]
+    assert (commands[0].v, commands[0].omega) == (commands[1].v, commands[1].omega)
+    assert commands[0].mode == commands[1].mode == "vr"
+    assert (commands[2].v, commands[2].omega) != (commands[0].v, commands[0].omega)
+
+
+def test_orientation_tracking_on_a_turn_keeps_pace_with_the_slot_not_the_reference() -> None:
+    # The slot 40 m to the left of a lead at (2 m/s, 0.1 rad/s) lies beyond the turn's centre: it moves backwards at
+    # 2 m/s, so a robot facing the way it moves drives forwards at 2 m/s (the reference's own speed would reverse it).
+    from dataclasses import replace
+
+    from formation.agents.agent import predict, tracking_command
+
+    cfg = replace(scenario("column").agent_config("F1"), lead_velocity=(2.0, 0.1), offset=(-40.0, 0.0))
+    phi = cfg.slot_angle
+    assert abs(phi) == pytest.approx(math.pi)
+    reference = predict(Broadcast("R", 0, 0.0, 0.0, 0.0, 0.0, 2.0, 0.1, 0, "lead", (), None, True, False), 0.0)
+    for heading in (math.pi, math.pi - 0.5):
+        v, _ = tracking_command(cfg, "orientation", (0.0, 40.0, heading), reference, 0.0, phi, phi)
+        assert v == pytest.approx(2.0 * math.cos(heading - math.pi), abs=1e-12)

@@ -11,6 +11,7 @@ from formation.agents.geometry import (
     desired_slot,
     rigid_velocity,
     slot_angle,
+    slot_speed,
     slot_velocity,
     tracking_error,
     turning_reference,
@@ -28,20 +29,21 @@ def slot_at(pose_r: tuple[float, float, float], u_r: tuple[float, float], t: flo
 @pytest.mark.parametrize(("r", "l"), OFFSETS)
 @pytest.mark.parametrize(("v_r", "w_r"), TURNS)
 def test_the_slot_moves_along_its_heading(r: float, l: float, v_r: float, w_r: float) -> None:
-    """Central differences of the slot on the reference's arc: its velocity is slot_velocity, along theta_r + phi
-    (against it while the reference reverses), also where the slot moves opposite to the reference."""
+    """Central differences of the slot on the reference's arc: its velocity is slot_velocity, its speed slot_speed,
+    and it moves forwards along theta_r + phi, also where it moves opposite to the reference or the lead reverses."""
     pose_r, h = (12.0, -7.0, 0.8), 1e-6
     rate = (slot_at(pose_r, (v_r, w_r), h, r, l) - slot_at(pose_r, (v_r, w_r), -h, r, l)) / (2 * h)
     assert rate == pytest.approx(slot_velocity(*pose_r, v_r, w_r, r, l), abs=1e-6)
+    assert float(np.hypot(*rate)) == pytest.approx(slot_speed(v_r, w_r, r, l), abs=1e-6)
     heading = pose_r[2] + slot_angle(v_r, w_r, r, l)
     along = rate @ [math.cos(heading), math.sin(heading)]
     assert abs(along) == pytest.approx(float(np.hypot(*rate)), rel=1e-7)
-    assert along * v_r > 0
+    assert along > 0
 
 
-def test_without_a_turn_the_angle_is_zero_and_the_pose_to_track_is_the_reference_to_the_bit() -> None:
+def test_straight_ahead_the_angle_is_zero_and_the_pose_to_track_is_the_reference_to_the_bit() -> None:
     pose_r, r, l = (3.0, 4.0, 0.3), 10.0, 15.0
-    assert slot_angle(2.5, 0.0, r, l) == 0.0 and slot_angle(-2.5, 0.0, r, l) == 0.0
+    assert slot_angle(2.5, 0.0, r, l) == 0.0 and slot_angle(-2.5, 0.0, r, l) == math.pi
     assert turning_reference(*pose_r, 2.5, 0.1, r, l, 0.0) == (pose_r, (2.5 * math.cos(0.3), 2.5 * math.sin(0.3)))
 
 

@@ -279,7 +279,12 @@ def test_a_formation_on_a_lead_turn_settles_exactly_into_its_slots(shape: str, t
     doc = result.summary()
     assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
     for rid in result.trajectory.ids[1:]:
-        assert slot_errors(result.trajectory, rid)[1][-1] < 1e-3, rid
+        delta, error = slot_errors(result.trajectory, rid)
+        assert error[-1] < 1e-3, rid
+        # On the slot the heading is the slot's own, phi off the reference's (phi from the lead's turn).
+        phi = result.scenario.agent_config(rid).slot_angle
+        assert abs(phi) > 0.01 or shape == "line"
+        assert abs(delta[-1, 2] + phi) < 1e-3, rid
 
 
 def test_the_papers_vr_tracking_settles_off_the_slot_on_a_turn_by_the_chord() -> None:
@@ -308,3 +313,19 @@ def test_a_formation_around_a_parked_leader_parks_in_its_slots(shape: str) -> No
         assert slot_errors(result.trajectory, rid)[1][-1] < 1e-3, rid
         heading = slot_errors(result.trajectory, rid)[0][-1, 2]
         assert abs(heading) < 1e-3, rid
+
+
+@pytest.mark.parametrize("name", ["column", "line"])
+def test_without_a_turn_slot_tracking_changes_nothing_to_the_bit(name: str) -> None:
+    ours = simulate(scenario(name, "run.duration=60"))
+    paper = simulate(scenario(name, "run.duration=60", "supervisor.slot_tracking=false"))
+    assert np.array_equal(ours.trajectory.poses, paper.trajectory.poses)
+    assert np.array_equal(ours.commands, paper.commands)
+
+
+def test_a_reversing_lead_is_followed_forwards_into_the_slots() -> None:
+    # Facing the way their slots move, the followers drive forwards; reversing with the lead as the paper's
+    # heading convention would have it, VR tracking's heading dynamics are unstable (both ended 470-490 m off).
+    moved = ("robots.R.velocity=[-2.5, 0.0]", "robots.F1.pose=[130, 10, 0]", "robots.F2.pose=[150, 15, 0]")
+    doc = simulate(scenario("column", *moved)).summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc["robots"]

@@ -252,9 +252,7 @@ def tracking_command(
         if phi == 0.0:
             v = orientation_speed(reference, pose[2])
         else:
-            r, l = cfg.offset
-            x_s, y_s = desired_slot(reference.x, reference.y, reference.theta, r, l)
-            vx, vy = rigid_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, x_s, y_s)
+            vx, vy = slot_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, *cfg.offset)
             v = vx * math.cos(pose[2]) + vy * math.sin(pose[2])
         if cfg.controller == "fl":
             return v, fl_orientation(pose[2], heading, reference.omega, cfg.fl)

@@ -84,15 +84,16 @@ class AgentConfig:
         """From the reference's heading to this follower's on its slot while the formation keeps the lead velocity
         (`geometry.slot_angle`): the formation's planned turn, not the reference's momentary one (a reference
         slowed or steered by its safety layer does not swing every follower's target); 0 without a turn."""
-        if not self.supervisor.slot_tracking:
+        v, omega = self.lead_velocity
+        if (omega == 0.0 and v >= 0.0) or not self.supervisor.slot_tracking:  # the paper's case first: per tick
             return 0.0
-        return slot_angle(*self.lead_velocity, *self.offset)
+        return slot_angle(v, omega, *self.offset)
 
     @property
     def parked(self) -> bool:
         """The lead velocity is zero, so every slot stands still: the followers park there (`park`). A slot at the
         centre of a lead turn stands still too, but its heading turns: it is left to VR tracking."""
-        return self.supervisor.slot_tracking and self.lead_velocity == (0.0, 0.0)
+        return self.lead_velocity == (0.0, 0.0) and self.supervisor.slot_tracking
 
     @property
     def relevance(self) -> float:
@@ -199,6 +200,11 @@ def peers_now(heard: tuple[Broadcast, ...], t: float) -> list[Peer]:
     return [predict(b, t) for b in heard]
 
 
+def heading_on_slot(reference: Peer, phi: float) -> float:
+    """A robot's heading on its slot: the reference's, phi off it on a lead turn (the same float without one)."""
+    return reference.theta + phi if phi != 0.0 else reference.theta
+
+
 def vr_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer, phi: float) -> Vec2:
     """VR tracking, in the configured law family, of the pose whose tracking puts the robot on its slot: the
     reference itself, or on a lead turn (phi = `cfg.slot_angle` != 0) the pose `turning_reference` gives (the
@@ -236,7 +242,6 @@ def tracking_command(
     reference: Peer,
     theta_integral: float,
     phi: float,
-    heading: float,
 ) -> Vec2:
     """The command of a tracking mode (no conflict): approach, orientation (to the slot's heading, phi off the
     reference's) or VR tracking."""
@@ -254,6 +259,7 @@ def tracking_command(
         else:
             vx, vy = slot_velocity(reference.x, reference.y, reference.theta, reference.v, reference.omega, *cfg.offset)
             v = vx * math.cos(pose[2]) + vy * math.sin(pose[2])
+        heading = heading_on_slot(reference, phi)
         if cfg.controller == "fl":
             return v, fl_orientation(pose[2], heading, reference.omega, cfg.fl)
         return v, vss_orientation(pose[2], heading, reference.omega, theta_integral, cfg.orientation)
@@ -364,23 +370,21 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
     else:
         r, l = cfg.offset
         phi = cfg.slot_angle
-        heading = reference.theta + phi if phi != 0.0 else reference.theta
-        e_theta = wrap_angle(pose[2] - heading)
+        e_theta = wrap_angle(pose[2] - heading_on_slot(reference, phi))
         slot = desired_slot(reference.x, reference.y, reference.theta, r, l)
         distance = math.hypot(slot[0] - pose[0], slot[1] - pose[1])
         progress = advance(cfg.progress, state.progress, obs.t, distance, cfg.tolerance)
         if progress.stuck != state.progress.stuck:
             events.append(_stuck_event(cfg, obs.t, progress, distance))
-        parked = cfg.parked
-        track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance, parked)
+        track = tracking_mode(cfg.supervisor, sup_state.mode, e_theta, distance, cfg.parked)
         integral = state.theta_integral if state.mode == "orientation" else 0.0
-        tracking = tracking_command(cfg, track, pose, reference, integral, phi, heading)
+        tracking = tracking_command(cfg, track, pose, reference, integral, phi)
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.
         motion = limits.scale(*tracking) if bounded else tracking
         sup_state, decision = decide(
-            cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t, parked
+            cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t, track
         )
         mode, leaders, reason = decision.mode, decision.leader_ids, decision.reason
         v, omega = mode_command(cfg, decision, pose, tracking)

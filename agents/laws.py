@@ -84,6 +84,13 @@ def sliding_surface(pose_i: Pose, pose_r: Pose, r: float, l: float) -> Vec2:
     return e_x - e_th * ar * math.sin(pose_i[2]), e_y + e_th * ar * math.cos(pose_i[2])
 
 
+def _point_velocity(pose_r: Pose, v_r: float, velocity_r: Vec2 | None) -> Vec2:
+    """The reference point's velocity: given (a virtual reference), or v_r along its heading (a unicycle)."""
+    if velocity_r is not None:
+        return velocity_r
+    return v_r * math.cos(pose_r[2]), v_r * math.sin(pose_r[2])
+
+
 def vss_vr(
     pose_i: Pose, pose_r: Pose, u_r: Vec2, r: float, l: float, gains: VssGains, velocity_r: Vec2 | None = None
 ) -> Vec2:
@@ -112,7 +119,7 @@ def vss_vr(
     m21 = s
     m22 = -r * s + l * c + ar * c - ar * e_th * s
     # C B_r u_r: the reference's motion seen through the sliding function.
-    vx_r, vy_r = (v_r * math.cos(pose_r[2]), v_r * math.sin(pose_r[2])) if velocity_r is None else velocity_r
+    vx_r, vy_r = _point_velocity(pose_r, v_r, velocity_r)
     ff1 = vx_r - ar * s * w_r
     ff2 = vy_r + ar * c * w_r
     rhs1 = ff1 - gains.K[0] * s1 - gains.Q[0] * sat(s1 / gains.epsilon)
@@ -161,7 +168,7 @@ def fl_vr(
     v_r = u_r[0]
     c, s = math.cos(th), math.sin(th)
     e_x, e_y, _ = tracking_error(pose_i, pose_r, r, l)
-    vx_r, vy_r = (v_r * math.cos(pose_r[2]), v_r * math.sin(pose_r[2])) if velocity_r is None else velocity_r
+    vx_r, vy_r = _point_velocity(pose_r, v_r, velocity_r)
     w1 = vx_r - gains.k[0] * e_x
     w2 = vy_r - gains.k[1] * e_y
     # B_v^-1 = (1/l) [[-r s + l c, r c + l s], [-s, c]]

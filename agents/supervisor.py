@@ -102,6 +102,7 @@ class Decision:
 
 
 _VR_DECISION = Decision("vr", "no conflict")
+_PARK_DECISION = Decision("park", "the slot stands still")
 
 
 def tracking_mode(
@@ -128,7 +129,7 @@ def _tracking(
     if mode == "approach":
         decision = Decision("approach", f"{slot_distance:.1f} m from the slot")
     elif mode == "park":
-        decision = Decision("park", "the slot stands still")
+        decision = _PARK_DECISION
     elif mode == "orientation":
         decision = Decision("orientation", f"heading error {math.degrees(e_theta):.0f} deg")
     else:
@@ -178,9 +179,10 @@ def decide(
     e_theta: float,
     tracking_command: Vec2,
     t: float = 0.0,
-    parked: bool = False,
+    track: str | None = None,
 ) -> tuple[SupervisorState, Decision]:
-    """One supervisor step for a follower at time t. `peers` excludes the reference.
+    """One supervisor step for a follower at time t. `peers` excludes the reference. `track` is the tracking mode
+    the caller has already decided by `tracking_mode` from this state (None: it is decided here).
 
     `tracking_command` is what the law of the tracking mode (`tracking_mode`, from this state) would command
     now, within the motors' bounds; it predicts the robot's motion and decides whether a conflict is over (the
@@ -228,7 +230,7 @@ def decide(
     conflict_ids = tuple(peer.id for _, peer in conflicts)
 
     slot_distance = math.hypot(slot_x - x, slot_y - y)
-    mode = tracking_mode(params, state.mode, e_theta, slot_distance, parked)
+    mode = track if track is not None else tracking_mode(params, state.mode, e_theta, slot_distance)
     if not conflicts and state.mode != "ll_rear":
         return _tracking(params, state, mode, e_theta, slot_distance, t)
 

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from formation.agents.geometry import slot_point, slot_speed
+from formation.agents.geometry import slot_point
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
@@ -273,12 +273,14 @@ def _vector(values: Sequence[float]) -> str:
 
 
 def _turn_within_limits(spec: FleetSpec, offsets: Sequence[tuple[float, float]], v_max: float) -> None:
-    """The loader's rule, named by the option: on the lead turn every slot must move within the motors."""
+    """The loader's rules, named by the option: the lead turn within omega_max, every slot within v_max."""
+    from formation.deploy.scenario import fastest_slot
+
     if abs(spec.lead_turn) > spec.omega_max:
         raise ScenarioError(
             "--lead-turn", "W", f"{abs(spec.lead_turn):g} rad/s is above omega_max = {spec.omega_max:g} rad/s"
         )
-    fastest = max(slot_speed(spec.lead_speed, spec.lead_turn, *o) for o in offsets)
+    _, fastest = fastest_slot(offsets, (spec.lead_speed, spec.lead_turn))
     if fastest > v_max:
         raise ScenarioError(
             "--lead-turn", "W", f"{spec.lead_turn:g} rad/s moves the outermost slot at {fastest:.3g} m/s, above "

@@ -83,6 +83,7 @@ class Scenario:
     orientation: OrientationGains
     ll: LLGains
     fl: FlGains
+    park: ParkGains
     limits: Limits
     safety: SafetyParams
     progress: ProgressParams
@@ -91,7 +92,6 @@ class Scenario:
     robots: tuple[RobotSpec, ...]
     document: dict[str, Any]
     faults: tuple[Fault, ...] = ()
-    park: ParkGains = _PARK
 
     @property
     def process_faults(self) -> tuple[Fault, ...]:
@@ -386,9 +386,10 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
 
     robots = _robots(top, source)
     _no_overlap(robots, body, source)
-    _within_limits(robots, limits, source)
     if check_formation:
         _formation_is_safe(robots, body, source)
+    _within_limits(robots, limits, source)
+    if check_formation:  # after the lead speed's own check: without a turn every slot moves at the lead speed
         _slots_within_limits(robots, limits, source)
     _sampled_loops_converge(run.dt, vss, orientation, ll, fl, park, source)
     ids = {r.id for r in robots}
@@ -435,6 +436,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         orientation=orientation,
         ll=ll,
         fl=fl,
+        park=park,
         limits=limits,
         safety=safety,
         progress=progress,
@@ -443,7 +445,6 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         robots=robots,
         document=copy.deepcopy(doc),
         faults=faults,
-        park=park,
     )
 
 
@@ -552,19 +553,25 @@ def _within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> 
         )
 
 
+def fastest_slot(offsets: Sequence[tuple[float, float]], lead_velocity: tuple[float, float]) -> tuple[int, float]:
+    """The index of the slot that moves fastest while the formation keeps the lead velocity, and its speed: on a
+    lead turn a slot moves faster than the lead the farther out it lies. Used by the loader and the generator."""
+    speeds = [slot_speed(*lead_velocity, r, l) for r, l in offsets]
+    k = max(range(len(speeds)), key=speeds.__getitem__)
+    return k, speeds[k]
+
+
 def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> None:
-    """On a lead turn a slot moves faster than the lead the farther out it lies: a follower must be able to match it."""
+    """A follower must be able to keep up with its slot (`fastest_slot`)."""
     leader = next(r for r in robots if r.role == "leader")
-    v, omega = leader.velocity
-    for robot in robots:
-        if robot.role != "follower":
-            continue
-        speed = slot_speed(v, omega, *robot.offset)
-        if speed > limits.v_max:
-            raise ScenarioError(
-                source, f"robots[{robot.id}].offset", f"puts its slot where it moves at {speed:.3g} m/s on the lead "
-                f"turn ({omega:g} rad/s), above limits.v_max = {limits.v_max:g} m/s: it could never keep its slot",
-            )  # fmt: skip
+    followers = [r for r in robots if r.role == "follower"]
+    k, speed = fastest_slot([r.offset for r in followers], leader.velocity)
+    if speed > limits.v_max:
+        turn = leader.velocity[1]
+        raise ScenarioError(
+            source, f"robots[{followers[k].id}].offset", f"puts its slot where it moves at {speed:.3g} m/s on the lead "
+            f"turn ({turn:g} rad/s), above limits.v_max = {limits.v_max:g} m/s: it could never keep its slot",
+        )  # fmt: skip
 
 
 def _sampled_loops_converge(

@@ -213,5 +213,5 @@ def test_orientation_tracking_on_a_turn_keeps_pace_with_the_slot_not_the_referen
     assert abs(phi) == pytest.approx(math.pi)
     reference = predict(Broadcast("R", 0, 0.0, 0.0, 0.0, 0.0, 2.0, 0.1, 0, "lead", (), None, True, False), 0.0)
     for heading in (math.pi, math.pi - 0.5):
-        v, _ = tracking_command(cfg, "orientation", (0.0, 40.0, heading), reference, 0.0, phi, phi)
+        v, _ = tracking_command(cfg, "orientation", (0.0, 40.0, heading), reference, 0.0, phi)
         assert v == pytest.approx(2.0 * math.cos(heading - math.pi), abs=1e-12)

@@ -49,7 +49,7 @@ def test_straight_ahead_the_angle_is_zero_and_the_pose_to_track_is_the_reference
 
 @pytest.mark.parametrize(("r", "l"), OFFSETS)
 @pytest.mark.parametrize(("v_r", "w_r"), TURNS)
-def test_a_robot_on_its_slot_with_the_slot_tracking_has_no_tracking_error(
+def test_a_robot_on_its_slot_with_the_slots_heading_has_no_tracking_error(
     r: float, l: float, v_r: float, w_r: float
 ) -> None:
     """The returned pose is where the VR of a robot on its slot lies: the tracking error (14) is zero there, and the

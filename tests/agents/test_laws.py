@@ -26,6 +26,7 @@ from formation.agents.laws import (
     vss_orientation,
     vss_vr,
 )
+from formation.protocol.body import Limits
 from formation.protocol.errors import ControlError
 from formation.protocol.unicycle import arc_step, wrap_angle
 
@@ -302,15 +303,13 @@ def test_park_makes_its_lyapunov_function_decrease_as_derived() -> None:
 @pytest.mark.parametrize("seed", range(3))
 def test_park_brings_a_sampled_robot_within_bounded_motors_to_the_pose_and_keeps_it_there(seed: int) -> None:
     # Scaled into 5 m/s and 1 rad/s as a bounded robot's command is, at dt = 0.05 s, from anywhere 115 m around.
-    gains, rng = ParkGains(), np.random.default_rng(seed)
+    gains, rng, motors = ParkGains(), np.random.default_rng(seed), Limits(v_max=5.0, omega_max=1.0)
     for _ in range(10):
         goal = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
         pose = (float(rng.uniform(-80, 80)), float(rng.uniform(-80, 80)), float(rng.uniform(-math.pi, math.pi)))
         worst_late = 0.0
         for step in range(int(200 / 0.05)):
-            v, w = park(pose, goal, gains)
-            f = max(1.0, abs(v) / 5.0, abs(w) / 1.0)
-            pose = arc_step(*pose, v / f, w / f, 0.05)
+            pose = arc_step(*pose, *motors.scale(*park(pose, goal, gains)), 0.05)
             if step * 0.05 >= 120.0:
                 miss = math.hypot(pose[0] - goal[0], pose[1] - goal[1]) + abs(wrap_angle(pose[2] - goal[2]))
                 worst_late = max(worst_late, miss)

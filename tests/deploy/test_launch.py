@@ -274,8 +274,10 @@ def test_a_plain_zenoh_subscriber_decodes_every_payload_with_msgpack_alone(fleet
         [sys.executable, str(script), endpoint, fleet.name], stdout=subprocess.PIPE, text=True, cwd=tmp_path
     )
     fleet.started.append(listener)
+    # On the wall clock: a lockstep run can be through most of its 1000 ticks before the listener has joined (it got
+    # 266 truths once, on a slow machine); over 10 s of real time joining late costs a second at most.
     run = fleet.cli(
-        "run", COLUMN, "--quiet", "--listen", endpoint, "--set", "run.duration=10",
+        "run", COLUMN, "--quiet", "--listen", endpoint, "--set", "run.duration=10", "--clock", "realtime",
         "--out", str(tmp_path / "run.mcap"), "--fleet", fleet.name,
     )  # fmt: skip
     _, err = run.communicate(timeout=120)

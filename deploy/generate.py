@@ -78,6 +78,11 @@ def slot_points(offsets: Sequence[tuple[float, float]]) -> list[tuple[float, flo
     return [(-l, -r) for r, l in offsets]
 
 
+def _exact(value: float) -> str:
+    """A number as the shortest text that reads back as the same value, so that a printed command reproduces a run."""
+    return str(value) if isinstance(value, int) else repr(float(value)).removesuffix(".0")
+
+
 @dataclass(frozen=True, slots=True)
 class FleetSpec:
     shape: str
@@ -107,14 +112,14 @@ class FleetSpec:
 
     @property
     def command(self) -> str:
-        """The `formation scenario` options that write this spec (the defaults left out)."""
+        """The `formation scenario` options that write this spec (the defaults left out), every number exact."""
         default = FleetSpec(self.shape, self.robots, self.spacing)
-        words = [f"--shape {self.shape}", f"--robots {self.robots}", f"--spacing {self.spacing:g}"]
+        words = [f"--shape {self.shape}", f"--robots {self.robots}", f"--spacing {_exact(self.spacing)}"]
         if self.scatter is not None:
-            words.append(f"--scatter {self.scatter[0]:g} {self.scatter[1]:g}")
+            words.append(f"--scatter {_exact(self.scatter[0])} {_exact(self.scatter[1])}")
         if self.v_max is not None or self.omega_max != default.omega_max:
             v_max = 2.0 * self.lead_speed if self.v_max is None else self.v_max
-            words.append(f"--limits {v_max:g} {self.omega_max:g}")
+            words.append(f"--limits {_exact(v_max)} {_exact(self.omega_max)}")
         for flag, value, base in (
             ("--seed", self.seed, default.seed),
             ("--lead-speed", self.lead_speed, default.lead_speed),
@@ -123,15 +128,15 @@ class FleetSpec:
             ("--dt", self.dt, default.dt),
         ):
             if value != base:
-                words.append(f"{flag} {value:g}")
+                words.append(f"{flag} {_exact(value)}")
         if self.assign != default.assign:
             words.append(f"--assign {self.assign}")
         if self.body != default.body:
-            words.append(f"--body {self.body.D:g} {self.body.d:g} {self.body.delta:g}")
+            words.append(f"--body {_exact(self.body.D)} {_exact(self.body.d)} {_exact(self.body.delta)}")
         if self.tolerance != default.tolerance:
-            words.append(f"--tolerance {self.tolerance:g}")
+            words.append(f"--tolerance {_exact(self.tolerance)}")
         if self.lead_turn != default.lead_turn:
-            words.append(f"--lead-turn {self.lead_turn:g}")
+            words.append(f"--lead-turn {_exact(self.lead_turn)}")
         return " ".join(words)
 
 

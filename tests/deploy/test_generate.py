@@ -149,3 +149,19 @@ def test_a_fleet_of_small_robots_is_written_to_its_own_scale_and_forms() -> None
     assert (sc.body, sc.run.tolerance) == (Body(0.15, 0.1, 0.05), 0.05)
     doc = simulate(sc).summary()
     assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+
+
+def test_the_printed_command_writes_the_same_scenario_to_the_last_digit(tmp_path: Path) -> None:
+    import dataclasses
+    import shlex
+
+    from formation.deploy.cli import main
+
+    # Drawn values, as the benches draw them: six significant digits would write a different fleet.
+    spec = FleetSpec(
+        "grid", 10, 12.443213456789, None, 5127, v_max=9.867891234567, omega_max=0.50673512345, lead_speed=3.7464512345,
+        range=61.23456789012, duration=600.0, assign="random", lead_turn=0.012345678912,
+    )  # fmt: skip
+    out = tmp_path / "again.toml"
+    assert main(["scenario", *shlex.split(spec.command), "--out", str(out)]) == 0
+    assert out.read_text() == scenario_toml(dataclasses.replace(spec, name="again"))

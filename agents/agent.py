@@ -200,6 +200,14 @@ def peers_now(heard: tuple[Broadcast, ...], t: float) -> list[Peer]:
     return [predict(b, t) for b in heard]
 
 
+def saturate(limits: Limits, mode: str, v: float, omega: float) -> Vec2:
+    """The command within the motors' bounds: scaled by one factor, which keeps the path's curvature, except far
+    from the slot (`approach`), where the robot turns at omega_max and keeps its speed. There the castor law asks
+    for more turn than omega_max whenever the heading is off, and scaling v down with it made robots crawl behind
+    the formation for whole runs (docs/reactive.md, "Bounded motors")."""
+    return limits.clip(v, omega) if mode == "approach" else limits.scale(v, omega)
+
+
 def heading_on_slot(reference: Peer, phi: float) -> float:
     """A robot's heading on its slot: the reference's, phi off it on a lead turn (the same float without one)."""
     return reference.theta + phi if phi != 0.0 else reference.theta
@@ -382,7 +390,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         others = [p for p in peers if p.id != reference.id]
         own = rank(cfg.priority, stuck=progress.stuck)
         # Predict with the motion the motors allow: a faster law command predicts closing that never happens.
-        motion = limits.scale(*tracking) if bounded else tracking
+        motion = saturate(limits, track, *tracking) if bounded else tracking
         sup_state, decision = decide(
             cfg.supervisor, sup_state, pose, own, cfg.offset, reference, others, e_theta, motion, obs.t, track
         )
@@ -394,7 +402,7 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         events.append(Event("nonfinite_command", obs.t, cfg.id, f"mode {mode}: ({v}, {omega}) replaced by (0, 0)"))
         v, omega = 0.0, 0.0
     if bounded:
-        v, omega = limits.scale(v, omega)
+        v, omega = saturate(limits, mode, v, omega)
     guarded = guard(cfg.safety, cfg.supervisor.body, limits, cfg.dt, pose, v, omega, peers)
     if guarded.binding:
         v, omega = guarded.v, guarded.omega

@@ -87,11 +87,14 @@ class Limits:
         over = max(abs(v) / self.v_max, abs(omega) / self.omega_max)
         return (v / over, omega / over) if over > 1.0 else (v, omega)
 
+    def clip(self, v: float, omega: float) -> tuple[float, float]:
+        """Each speed clamped to its own bound: the robot turns at omega_max and keeps its speed, on a wider path."""
+        return _clamp(v, -self.v_max, self.v_max), _clamp(omega, -self.omega_max, self.omega_max)
+
     def enforce(self, v: float, omega: float, previous: tuple[float, float], dt: float) -> tuple[float, float]:
         """The command the motors can apply this tick: each speed clamped to its bound and to its rate of
         change from the previous tick's applied speeds."""
-        v = _clamp(v, -self.v_max, self.v_max)
-        omega = _clamp(omega, -self.omega_max, self.omega_max)
+        v, omega = self.clip(v, omega)
         if self.a_max < math.inf:
             v = _clamp(v, previous[0] - self.a_max * dt, previous[0] + self.a_max * dt)
         if self.alpha_max < math.inf:

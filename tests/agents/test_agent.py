@@ -215,3 +215,22 @@ def test_orientation_tracking_on_a_turn_keeps_pace_with_the_slot_not_the_referen
     for heading in (math.pi, math.pi - 0.5):
         v, _ = tracking_command(cfg, "orientation", (0.0, 40.0, heading), reference, 0.0, phi)
         assert v == pytest.approx(2.0 * math.cos(heading - math.pi), abs=1e-12)
+
+
+def test_far_from_its_slot_a_robot_turns_at_omega_max_and_keeps_its_speed() -> None:
+    """Approach asks for more turn than a slow-turning robot has whenever its heading is off; scaling v down with
+    omega (as every other mode does, keeping the curvature) made such robots crawl behind the formation."""
+    cfg = load_scenario(bundled("column"), ["limits.v_max=8.0", "limits.omega_max=0.5", "supervisor.approach=10"])
+    f1 = cfg.agent_config("F1")
+    R = Broadcast("R", 0, 0.0, 100.0, 0.0, 0.0, 2.5, 0.0, 0, "lead", lead=True)
+    out = agent_step(f1, AgentState(), Observation("F1", 1, 0.0, 0.0, -10.0, 0.6, (R,)))
+    assert out.command.mode == "approach"
+    assert out.command.omega == -0.5 and out.command.v == 8.0
+    # Near the slot, VR tracking: scaled by one factor, on the path the law asked for.
+    from formation.agents.agent import predict, vr_command
+
+    pose = (68.0, 2.0, -1.2)
+    near = agent_step(f1, AgentState(), Observation("F1", 1, 0.0, *pose, (R,)))
+    asked = vr_command(f1, pose, predict(R, 0.0), 0.0)
+    assert near.command.mode == "vr" and abs(asked[1]) > 0.5  # 0.56 rad/s asked
+    assert (near.command.v, near.command.omega) == f1.limits.scale(*asked)

@@ -329,3 +329,18 @@ def test_a_reversing_lead_is_followed_forwards_into_the_slots() -> None:
     moved = ("robots.R.velocity=[-2.5, 0.0]", "robots.F1.pose=[130, 10, 0]", "robots.F2.pose=[150, 15, 0]")
     doc = simulate(scenario("column", *moved)).summary()
     assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+
+
+def test_slow_turning_followers_far_from_their_slots_do_not_crawl_behind_the_formation() -> None:
+    # A generated grid (bench/generated.py seed 5127) with omega_max 0.51 rad/s and a 3.75 m/s lead: F5 in approach,
+    # F6 yielding to it, each with its speed scaled down with its saturated turn, ended 123 and 132 m off at 100 s.
+    from formation.deploy.generate import FleetSpec, scenario_toml
+    from formation.deploy.scenario import scenario_from_text
+
+    spec = FleetSpec(
+        "grid", 10, 12.443164090852079, seed=5127, v_max=9.867894276901373, omega_max=0.5067348519473802,
+        lead_speed=3.746449890018777, duration=100.0,
+    )  # fmt: skip
+    doc = simulate(scenario_from_text(scenario_toml(spec), "generated", "grid10")).summary()
+    assert doc["contacts"] == 0 and doc["converged"], {k: r["final_error"] for k, r in doc["robots"].items()}
+    assert "approach" in doc["robots"]["F5"]["modes_used"]

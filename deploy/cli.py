@@ -162,6 +162,9 @@ def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
         keys = FleetKeys()
 
         def sink(key: str, data: bytes, t: float) -> None:
+            # The signal's flag, not only its Interrupted, ends the run: once in the suite a SIGINT left this loop
+            # running (cause not found; Python drops an exception raised where it cannot propagate, a finalizer).
+            STOP.check()
             now = time.time_ns()
             writer.write(key, data, now, round(t * 1e9))
             tap.feed(key, data, now)

@@ -344,3 +344,21 @@ def test_slow_turning_followers_far_from_their_slots_do_not_crawl_behind_the_for
     doc = simulate(scenario_from_text(scenario_toml(spec), "generated", "grid10")).summary()
     assert doc["contacts"] == 0 and doc["converged"], {k: r["final_error"] for k, r in doc["robots"].items()}
     assert "approach" in doc["robots"]["F5"]["modes_used"]
+
+
+def test_a_stop_flag_set_without_its_interrupted_still_ends_a_logged_simulation(tmp_path: Path) -> None:
+    from formation.deploy.cli import _simulate_to_log, build_parser
+    from formation.deploy.scenario import bundled
+    from formation.protocol.errors import Interrupted
+    from formation.protocol.stop import STOP
+
+    out = tmp_path / "cut.mcap"
+    args = build_parser().parse_args(["simulate", "column", "--out", str(out)])
+    STOP.reason = "SIGINT"  # as if the handler's Interrupted had been raised somewhere that dropped it
+    try:
+        with pytest.raises(Interrupted):
+            _simulate_to_log(scenario("column"), str(bundled("column")), args)
+    finally:
+        STOP.reason = ""
+    run = read_run(out)
+    assert run.complete and run.truths == []  # cut at the first record, and the file finished

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 from formation.protocol.unicycle import wrap_angle
@@ -48,6 +49,15 @@ def slot_velocity(
 def slot_speed(v_lead: float, omega_lead: float, r: float, l: float) -> float:
     """How fast the slot at (r, l) moves while the formation keeps the lead velocity: |(v + omega r, -omega l)|."""
     return math.hypot(v_lead + omega_lead * r, omega_lead * l)
+
+
+def fastest_slot(offsets: Sequence[tuple[float, float]], lead_velocity: tuple[float, float]) -> tuple[int, float]:
+    """The index of the slot that moves fastest while the formation keeps the lead velocity, and its speed: on a
+    lead turn a slot moves faster than the lead the farther out it lies (the loader and the generator refuse one
+    beyond v_max)."""
+    speeds = [slot_speed(*lead_velocity, r, l) for r, l in offsets]
+    k = max(range(len(speeds)), key=speeds.__getitem__)
+    return k, speeds[k]
 
 
 def slot_angle(v_lead: float, omega_lead: float, r: float, l: float) -> float:

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from formation.agents.geometry import slot_point
+from formation.agents.geometry import fastest_slot, slot_point
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
@@ -279,8 +279,6 @@ def _vector(values: Sequence[float]) -> str:
 
 def _turn_within_limits(spec: FleetSpec, offsets: Sequence[tuple[float, float]], v_max: float) -> None:
     """The loader's rules, named by the option: the lead turn within omega_max, every slot within v_max."""
-    from formation.deploy.scenario import fastest_slot
-
     if abs(spec.lead_turn) > spec.omega_max:
         raise ScenarioError(
             "--lead-turn", "W", f"{abs(spec.lead_turn):g} rad/s is above omega_max = {spec.omega_max:g} rad/s"

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
-from formation.agents.geometry import slot_point, slot_speed
+from formation.agents.geometry import fastest_slot, slot_point
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
@@ -551,14 +551,6 @@ def _within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> 
         raise ScenarioError(
             source, "limits.omega_max", f"{limits.omega_max:g} rad/s is below the lead turn rate {abs(omega):g} rad/s"
         )
-
-
-def fastest_slot(offsets: Sequence[tuple[float, float]], lead_velocity: tuple[float, float]) -> tuple[int, float]:
-    """The index of the slot that moves fastest while the formation keeps the lead velocity, and its speed: on a
-    lead turn a slot moves faster than the lead the farther out it lies. Used by the loader and the generator."""
-    speeds = [slot_speed(*lead_velocity, r, l) for r, l in offsets]
-    k = max(range(len(speeds)), key=speeds.__getitem__)
-    return k, speeds[k]
 
 
 def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: str) -> None:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formation.agents.agent import AgentState, agent_step, peers_now, remember
+from formation.agents.agent import AgentState, agent_step, peers_now, predict, remember, tracking_command, vr_command
 from formation.deploy.scenario import bundled, load_scenario
 from formation.protocol.messages import MODES, Broadcast, Observation
 from formation.protocol.unicycle import arc_step
@@ -174,8 +175,6 @@ def test_the_supervisor_predicts_with_the_command_the_motors_allow() -> None:
 def test_a_follower_parks_only_when_the_lead_stands_still() -> None:
     """Every slot stands still then; a slot at the centre of a lead turn (l = 0, r = -v / omega) stands still too,
     but its heading turns, so it is left to VR tracking; the paper's rules never park."""
-    from dataclasses import replace
-
     cfg = scenario("column").agent_config("F1")
     assert not cfg.parked
     assert replace(cfg, lead_velocity=(0.0, 0.0)).parked
@@ -188,8 +187,6 @@ def test_a_follower_parks_only_when_the_lead_stands_still() -> None:
 def test_the_slot_angle_comes_from_the_planned_lead_turn_not_the_references_momentary_one() -> None:
     """A reference that turns for a moment (its safety layer steering it) leaves the followers of a straight plan on
     the paper's VR tracking, to the bit; with a turning plan the same broadcast is tracked by the slot's heading."""
-    from dataclasses import replace
-
     straight = scenario("column").agent_config("F1")
     paper = replace(straight, supervisor=replace(straight.supervisor, slot_tracking=False))
     turning = replace(straight, lead_velocity=(2.5, 0.05))
@@ -204,10 +201,6 @@ def test_the_slot_angle_comes_from_the_planned_lead_turn_not_the_references_mome
 def test_orientation_tracking_on_a_turn_keeps_pace_with_the_slot_not_the_reference() -> None:
     # The slot 40 m to the left of a lead at (2 m/s, 0.1 rad/s) lies beyond the turn's centre: it moves backwards at
     # 2 m/s, so a robot facing the way it moves drives forwards at 2 m/s (the reference's own speed would reverse it).
-    from dataclasses import replace
-
-    from formation.agents.agent import predict, tracking_command
-
     cfg = replace(scenario("column").agent_config("F1"), lead_velocity=(2.0, 0.1), offset=(-40.0, 0.0))
     phi = cfg.slot_angle
     assert abs(phi) == pytest.approx(math.pi)
@@ -227,8 +220,6 @@ def test_far_from_its_slot_a_robot_turns_at_omega_max_and_keeps_its_speed() -> N
     assert out.command.mode == "approach"
     assert out.command.omega == -0.5 and out.command.v == 8.0
     # Near the slot, VR tracking: scaled by one factor, on the path the law asked for.
-    from formation.agents.agent import predict, vr_command
-
     pose = (68.0, 2.0, -1.2)
     near = agent_step(f1, AgentState(), Observation("F1", 1, 0.0, *pose, (R,)))
     asked = vr_command(f1, pose, predict(R, 0.0), 0.0)

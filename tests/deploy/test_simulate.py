@@ -15,7 +15,12 @@ from formation.agents.geometry import sat
 from formation.agents.laws import sliding_surface
 from formation.analysis.log import read_run
 from formation.analysis.metrics import MODE_CODE, slot_errors
+from formation.deploy.cli import _simulate_to_log, build_parser
+from formation.deploy.generate import FleetSpec, scenario_toml
+from formation.deploy.scenario import Scenario, bundled, scenario_from_text
 from formation.deploy.simulate import SimResult, simulate
+from formation.protocol.errors import Interrupted
+from formation.protocol.stop import STOP
 from tests.conftest import Cli, Fleet, scenario
 
 
@@ -209,9 +214,6 @@ def test_neighbours_beyond_the_relevance_radius_change_nothing(monkeypatch: pyte
     """Skipping far neighbours is a saving, not an approximation: the run is the same to the bit."""
     import dataclasses
 
-    from formation.deploy.generate import FleetSpec, scenario_toml
-    from formation.deploy.scenario import Scenario, scenario_from_text
-
     sc = scenario_from_text(scenario_toml(FleetSpec("grid", 9, 12.0, seed=2, duration=40.0)), "grid9", "grid9")
     assert sc.agent_config("F1").relevance < 40.0
     filtered = simulate(sc)
@@ -237,8 +239,6 @@ def test_section_5_1_stays_contact_free_and_converged_with_real_motor_limits(nam
 
 @pytest.mark.parametrize("seed", [1, 2, 3, 4])
 def test_seeded_random_starts_of_nine_robots_are_contact_free(seed: int) -> None:
-    from formation.deploy.generate import FleetSpec, scenario_toml
-    from formation.deploy.scenario import scenario_from_text
 
     spec = FleetSpec("grid" if seed % 2 else "wedge", 9, 20.0, seed=seed, range=80.0, duration=150.0)
     sc = scenario_from_text(scenario_toml(spec), f"nine#{seed}", "nine")
@@ -250,8 +250,6 @@ def test_seeded_random_starts_of_nine_robots_are_contact_free(seed: int) -> None
 def test_a_follower_whose_slot_is_just_safe_of_the_reference_settles_into_it() -> None:
     # One follower 8.7 m behind the leader (2(D + d) = 8 m), feedback linearization, motors 7.3 m/s: the
     # lookahead used to hold it in ll_reference 6 m short of its slot for the whole run.
-    from formation.deploy.generate import FleetSpec, scenario_toml
-    from formation.deploy.scenario import scenario_from_text
 
     spec = FleetSpec("column", 2, 8.7, seed=104, v_max=7.3, omega_max=1.23, lead_speed=2.79, duration=60.0)
     result = simulate(scenario_from_text(scenario_toml(spec), "generated", "column2", controller="fl"))
@@ -262,8 +260,6 @@ def test_a_follower_whose_slot_is_just_safe_of_the_reference_settles_into_it() -
 def turning(
     shape: str, robots: int, spacing: float, turn: float, *overrides: str, controller: str = "vss"
 ) -> SimResult:
-    from formation.deploy.generate import FleetSpec, scenario_toml
-    from formation.deploy.scenario import scenario_from_text
 
     spec = FleetSpec(shape, robots, spacing, seed=3, lead_turn=turn, duration=300.0)
     return simulate(scenario_from_text(scenario_toml(spec), "generated", shape, overrides, controller))
@@ -301,8 +297,6 @@ def test_the_papers_vr_tracking_settles_off_the_slot_on_a_turn_by_the_chord() ->
 @pytest.mark.parametrize("shape", ["wedge", "grid", "line"])
 def test_a_formation_around_a_parked_leader_parks_in_its_slots(shape: str) -> None:
     # VR tracking's heading error would not decay at all with the reference standing still (docs/fleets.md).
-    from formation.deploy.generate import FleetSpec, scenario_toml
-    from formation.deploy.scenario import scenario_from_text
 
     spec = FleetSpec(shape, 5, 15.0, seed=2, v_max=5.0, lead_speed=0.0, duration=120.0)
     result = simulate(scenario_from_text(scenario_toml(spec), "generated", shape))
@@ -334,8 +328,6 @@ def test_a_reversing_lead_is_followed_forwards_into_the_slots() -> None:
 def test_slow_turning_followers_far_from_their_slots_do_not_crawl_behind_the_formation() -> None:
     # A generated grid (bench/generated.py seed 5127) with omega_max 0.51 rad/s and a 3.75 m/s lead: F5 in approach,
     # F6 yielding to it, each with its speed scaled down with its saturated turn, ended 123 and 132 m off at 100 s.
-    from formation.deploy.generate import FleetSpec, scenario_toml
-    from formation.deploy.scenario import scenario_from_text
 
     spec = FleetSpec(
         "grid", 10, 12.443164090852079, seed=5127, v_max=9.867894276901373, omega_max=0.5067348519473802,
@@ -347,10 +339,6 @@ def test_slow_turning_followers_far_from_their_slots_do_not_crawl_behind_the_for
 
 
 def test_a_stop_flag_set_without_its_interrupted_still_ends_a_logged_simulation(tmp_path: Path) -> None:
-    from formation.deploy.cli import _simulate_to_log, build_parser
-    from formation.deploy.scenario import bundled
-    from formation.protocol.errors import Interrupted
-    from formation.protocol.stop import STOP
 
     out = tmp_path / "cut.mcap"
     args = build_parser().parse_args(["simulate", "column", "--out", str(out)])

@@ -26,7 +26,9 @@ def test_scaling_keeps_the_curvature_and_fits_both_bounds(v: float, omega: float
 @given(speeds, speeds)
 def test_clipping_bounds_each_speed_alone_and_keeps_the_one_that_fits(v: float, omega: float) -> None:
     cv, comega = LIMITS.clip(v, omega)
-    assert cv == max(-LIMITS.v_max, min(LIMITS.v_max, v)) and comega == max(-0.5, min(0.5, omega))
+    assert cv == max(-LIMITS.v_max, min(LIMITS.v_max, v)) and comega == max(
+        -LIMITS.omega_max, min(LIMITS.omega_max, omega)
+    )
     assert LIMITS.clip(2.0, 40.0) == (2.0, 0.5)  # the turn saturates, the speed is kept (scaling: 0.025 m/s)
 
 

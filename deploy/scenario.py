@@ -485,6 +485,12 @@ def _robots(top: Table, source: str) -> tuple[RobotSpec, ...]:
                 raise t.fail("offset", "r = l = 0 puts the follower on the reference: not a formation")
             if controller == "fl" and l == 0.0:
                 raise t.fail("offset", "l = 0 with controller 'fl': feedback-linearization VR tracking needs l != 0")
+            if controller == "fl" and l < 0.0:
+                # Zero dynamics of FL tracking: de/dt = -v_r sin(e) / l, so a slot ahead (l < 0) turns the robot round.
+                raise t.fail(
+                    "offset", f"l = {l:g} with controller 'fl': feedback-linearization VR tracking of a slot ahead of "
+                    "the reference turns the robot round (its heading error grows as -v_r sin(e) / l); use 'vss'",
+                )  # fmt: skip
             if controller == "vss" and abs(r) + l <= 0.0:
                 raise t.fail("offset", f"|r| + l = {abs(r) + l:g}: sliding-mode VR tracking needs |r| + l > 0")
             robots.append(RobotSpec(rid, role, priority, pose, offset=(r, l), controller=controller))

@@ -163,6 +163,30 @@ def test_fl_vr_linearizes_the_vr_error() -> None:
     assert (fwd - back) / (2 * h) == pytest.approx(-np.array(gains.k) * e, abs=1e-5)
 
 
+@pytest.mark.parametrize("l", [15.0, -15.0])
+def test_fl_vr_heading_zero_dynamics_turn_the_robot_round_for_a_slot_ahead(l: float) -> None:
+    """With the VR on the reference, FL leaves the heading to de/dt = -v_r sin(e) / l (docs/derivations.md): it decays
+    behind the reference (l > 0) and grows ahead of it (l < 0), which is why the loader refuses 'fl' with l < 0."""
+    gains, r, u_r, dt = FlGains(), 8.0, (2.0, 0.0), 0.01
+    lead = (0.0, 0.0, 0.0)
+    theta = 0.05
+    x_s, y_s = desired_slot(*lead, r, l)
+    # The follower whose VR is exactly on the reference, heading off by 0.05 rad.
+    x = x_s + l * (1.0 - math.cos(theta)) + r * math.sin(theta)
+    y = y_s - l * math.sin(theta) + r * (1.0 - math.cos(theta))
+    pose = (x, y, theta)
+    assert tracking_error(pose, lead, r, l)[:2] == pytest.approx((0.0, 0.0), abs=1e-12)
+    assert fl_vr(pose, lead, u_r, r, l, gains)[1] == pytest.approx(-u_r[0] * math.sin(theta) / l, rel=1e-12)
+    for _ in range(3000):
+        u = fl_vr(pose, lead, u_r, r, l, gains)
+        pose, lead = arc_step(*pose, *u, dt), arc_step(*lead, *u_r, dt)
+    heading_error = abs(wrap_angle(pose[2] - lead[2]))
+    if l > 0.0:
+        assert heading_error < 0.05 * math.exp(-u_r[0] / l * 30.0) * 1.5
+    else:
+        assert heading_error > math.pi / 2
+
+
 def test_orientation_reaching_law_along_a_closed_loop_trajectory() -> None:
     """S = e + lam int(e) obeys dS/dt = -eta1 sat(S/eps) - eta2 S on the discrete closed loop."""
     gains = OrientationGains()

@@ -92,6 +92,11 @@ ROBOT_CASES = [
         "robots[F2].offset",
         "l = 0 with controller 'fl'",
     ),
+    (
+        ('offset = [0.0, 15.0]\ncontroller = "vss"', 'offset = [10.0, -12.0]\ncontroller = "fl"'),
+        "robots[F2].offset",
+        "l = -12 with controller 'fl'",
+    ),
     (('role = "leader"', 'role = "boss"'), "robots[R].role", "must be one of"),
     (("velocity = [2.5, 0.0]", "velocity = [2.5, 0.0]\noffset = [1.0, 1.0]"), "robots[R].offset", "only followers"),
     (("pose = [50.0, -15.0, 0.0]", "pose = [50.0, -15.0]"), "robots[F2].pose", "array of 3"),

@@ -24,7 +24,7 @@ from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
 from formation.protocol.body import Body
 from formation.protocol.errors import ScenarioError
-from formation.protocol.spatial import within
+from formation.protocol.spatial import unlinked
 
 if TYPE_CHECKING:
     from formation.deploy.scenario import Scenario
@@ -204,15 +204,8 @@ def out_of_reach(scenario: Scenario) -> list[str]:
     range. A chain counts however long it is, though a relayed state ages one tick per hop and is used only
     while younger than max_age."""
     robots = scenario.robots
-    near = within([r.pose for r in robots], scenario.channel.range)
     leader = next(i for i, r in enumerate(robots) if r.role == "leader")
-    linked, frontier = {leader}, [leader]
-    while frontier:
-        for j in near[frontier.pop()]:
-            if j not in linked:
-                linked.add(j)
-                frontier.append(j)
-    return [r.id for i, r in enumerate(robots) if i not in linked]
+    return [robots[i].id for i in unlinked([r.pose for r in robots], scenario.channel.range, leader)]
 
 
 def random_starts(
@@ -293,13 +286,19 @@ def _turn_within_limits(spec: FleetSpec, offsets: Sequence[tuple[float, float]],
 
 def scenario_toml(spec: FleetSpec) -> str:
     """The scenario file's text: every section written out, so that the file says what the run does."""
-    from formation.deploy.scenario import closest_unsafe_slots  # here: the command line's shapes stay light
+    from formation.deploy.scenario import closest_unsafe_slots, unheard_slot  # here: the command line stays light
 
     offsets = slots(spec.shape, spec.robots - 1, spec.spacing)
     if (pair := closest_unsafe_slots([(0.0, 0.0), *offsets], spec.body)) is not None:
         raise ScenarioError(
             "--spacing", "S", f"slots {pair[2]:.4g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
             "a formation whose pairs are unsafe can never settle",
+        )  # fmt: skip
+    if (unheard := unheard_slot([(0.0, 0.0), *offsets], spec.range, 0)) is not None:
+        raise ScenarioError(
+            "--range", "R", f"{spec.range:g} m leaves slot F{unheard[0]} with no chain of slots within range to the "
+            f"leader's (the nearest joined slot is {unheard[1]:.4g} m away): a formation in which a robot hears "
+            "nobody can never be held",
         )  # fmt: skip
     poses = start_poses(spec, offsets)
     if spec.assign == "nearest":

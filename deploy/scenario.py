@@ -25,7 +25,7 @@ from formation.agents.supervisor import SupervisorParams
 from formation.protocol.body import Body, Limits
 from formation.protocol.errors import ScenarioError
 from formation.protocol.keys import ID_PATTERN, ID_RULE
-from formation.protocol.spatial import pairs_within
+from formation.protocol.spatial import pairs_within, unlinked
 from formation.protocol.tables import Table, describe_value, parse_value
 from formation.world.faults import Fault, fault_table, parse_plan
 from formation.world.model import ChannelParams, Perturbation, WorldConfig, WorldParams
@@ -396,6 +396,8 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
 
     chan = top.table("channel")
     comm_range = chan.number("range", math.inf, low=0.0, strict_low=True, finite=False)
+    if check_formation:
+        _formation_in_range(robots, comm_range, source)
     max_age = chan.number("max_age", DEFAULT_MAX_AGE, low=0.0, strict_low=True, finite=False)
     delay = chan.number("delay", _CHANNEL.delay, low=0.0)
     loss = chan.number("loss", _CHANNEL.loss, low=0.0, high=1.0)
@@ -529,6 +531,32 @@ def closest_unsafe_slots(offsets: Sequence[tuple[float, float]], body: Body) -> 
         return None
     rho, i, j = min(unsafe)
     return i, j, rho
+
+
+def unheard_slot(offsets: Sequence[tuple[float, float]], comm_range: float, leader: int) -> tuple[int, float] | None:
+    """Of the slots that no chain of slots within the range joins to the leader's, the one nearest a joined slot
+    (index into `offsets`, in which the leader's is (0, 0) at `leader`) and that distance; None if every slot is
+    joined. A robot on that slot would hear nobody, and a robot that hears nobody holds: the formation could
+    never be held."""
+    if not math.isfinite(comm_range):
+        return None
+    points = [slot_point(0.0, 0.0, 1.0, 0.0, r, l) for r, l in offsets]
+    lost = unlinked(points, comm_range, leader)
+    if not lost:
+        return None
+    joined = [p for i, p in enumerate(points) if i not in lost]
+    return min(((i, min(math.dist(points[i], p) for p in joined)) for i in lost), key=lambda item: (item[1], item[0]))
+
+
+def _formation_in_range(robots: Sequence[RobotSpec], comm_range: float, source: str) -> None:
+    leader = next(i for i, r in enumerate(robots) if r.role == "leader")
+    found = unheard_slot([r.offset for r in robots], comm_range, leader)
+    if found is not None:
+        raise ScenarioError(
+            source, "channel.range", f"{comm_range:g} m leaves the slot of {robots[found[0]].id} with no chain of "
+            f"slots within range to {robots[leader].id}'s (the nearest joined slot is {found[1]:.3f} m away): a "
+            "formation in which a robot hears nobody can never be held",
+        )  # fmt: skip
 
 
 def _formation_is_safe(robots: Sequence[RobotSpec], body: Body, source: str) -> None:

@@ -55,3 +55,15 @@ def within(points: Sequence[tuple[float, ...]], radius: float) -> list[list[int]
 def pairs_within(points: Sequence[tuple[float, ...]], radius: float) -> list[tuple[int, int]]:
     """Every pair (i, j), i < j, at most `radius` apart, in ascending order."""
     return [(i, j) for i, near in enumerate(within(points, radius)) for j in near if j > i]
+
+
+def unlinked(points: Sequence[tuple[float, ...]], radius: float, root: int) -> list[int]:
+    """The indices of the points that no chain of points, each at most `radius` from the next, joins to `root`."""
+    near = within(points, radius)
+    linked, frontier = {root}, [root]
+    while frontier:
+        for j in near[frontier.pop()]:
+            if j not in linked:
+                linked.add(j)
+                frontier.append(j)
+    return [i for i in range(len(points)) if i not in linked]

@@ -82,9 +82,13 @@ def test_the_command_writes_a_file_that_simulate_runs(cli: Cli, tmp_path: Path) 
     bad = cli("scenario", "--shape", "grid", "--robots", "9", "--spacing", "20", "--scatter", "10", "10",
               "--out", str(tmp_path / "x.toml"))  # fmt: skip
     assert bad.returncode == 2 and "too small" in bad.stderr and bad.stderr.count("\n") == 1
-    apart = cli("scenario", "--shape", "column", "--robots", "4", "--spacing", "20", "--range", "9.5",
-                "--out", str(tmp_path / "apart.toml"))  # fmt: skip
-    assert apart.returncode == 0 and "note: F1, F2, F3 start with no chain of neighbours within 9.5 m" in apart.stdout
+    apart = cli("scenario", "--shape", "column", "--robots", "4", "--spacing", "20", "--range", "25",
+                "--scatter", "300", "300", "--out", str(tmp_path / "apart.toml"))  # fmt: skip
+    assert apart.returncode == 0 and "note: F1, F2, F3 start with no chain of neighbours within 25 m" in apart.stdout
+    unheard = cli("scenario", "--shape", "column", "--robots", "4", "--spacing", "20", "--range", "19.5",
+                  "--out", str(tmp_path / "unheard.toml"))  # fmt: skip
+    assert unheard.returncode == 2 and unheard.stderr.count("\n") == 1, unheard.stderr
+    assert "--range" in unheard.stderr and "slot F1 with no chain of slots" in unheard.stderr
     small = tmp_path / "small.toml"
     made = cli("scenario", "--shape", "column", "--robots", "3", "--spacing", "1", "--body", "0.15", "0.1", "0.05",
                "--tolerance", "0.05", "--limits", "0.5", "2", "--lead-speed", "0.2", "--out", str(small))  # fmt: skip

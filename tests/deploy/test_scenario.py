@@ -51,6 +51,8 @@ BAD = [
     ("[gains.vss]\nK = [0.5]", None, "gains.vss.K", "array of 2"),
     ("[gains.vss]\nepsilon = nan", None, "gains.vss.epsilon", "finite"),
     ("[gains.foo]\nx = 1", None, "gains.foo", "unknown key"),
+    # The column's slots: F2 15 m behind R, F1 15 m behind F2.
+    ("[channel]\nrange = 14.9", None, "channel.range", "leaves the slot of F2 with no chain of slots"),
 ]
 
 

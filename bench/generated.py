@@ -18,6 +18,13 @@ With --turning the leader also turns, at a rate drawn (last, so the other draws 
 uniformly within +-omega_f: the largest rate at most omega_max / 2 at which every slot moves within 0.9 v_max.
 With --parked the leader stands still (the motors as drawn for the drawn lead speed): every slot stands still
 and the followers park there (`laws.park`).
+
+With --given-slots the slots are no shape's: each is drawn (after the other draws) uniformly in r within
++-3 spacings and l within -1.5 to 4 spacings, ahead of the leader too, redrawn while it is within 8.5 m of
+the leader or of a slot drawn before it, or breaks the law's rule (|r| + l > 0 for VSS); they are ordered by
+distance from the leader, and FL takes 30 % of the sets whose every l > 0 (`formation scenario --slot R L ...`
+writes them). A trial the loader refuses (a range that leaves some slot with no chain of slots to the
+leader's) is counted apart, as refused.
 """
 
 from __future__ import annotations
@@ -54,13 +61,27 @@ def turn_bound(offsets: list[tuple[float, float]], lead: float, v_max: float, om
     return low
 
 
-def trial(job: tuple[int, list[str], list[str], bool, bool]) -> dict[str, Any]:
-    from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml, slots
+def given_slots(rng: np.random.Generator, followers: int, spacing: float) -> list[tuple[float, float]]:
+    """Random slots, ahead of the leader too, none within 8.5 m of the leader or of another, |r| + l > 0."""
+    drawn: list[tuple[float, float]] = []
+    while len(drawn) < followers:
+        r, l = float(rng.uniform(-3.0, 3.0)) * spacing, float(rng.uniform(-1.5, 4.0)) * spacing
+        r, l = round(r, 3), round(l, 3)
+        if abs(r) + l > 0.0 and all(math.dist((r, l), p) > 8.5 for p in [(0.0, 0.0), *drawn]):
+            drawn.append((r, l))
+    return sorted(drawn, key=lambda p: (math.hypot(*p), p))
+
+
+def trial(job: tuple[Any, ...]) -> dict[str, Any]:
+    """One trial: job = (seed, overrides, faults, turning, parked[, given slots])."""
+    from formation.deploy.generate import GIVEN_SLOTS, FleetSpec, out_of_reach, scenario_toml, slots
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
+    from formation.protocol.errors import ScenarioError
     from formation.protocol.messages import MODES
 
-    seed, overrides, faults, turning, parked = job
+    seed, overrides, faults, turning, parked = job[:5]
+    given = len(job) > 5 and bool(job[5])
     rng = np.random.default_rng(np.random.SeedSequence([2026, seed]))
     shape = SHAPES[int(rng.integers(len(SHAPES)))]
     robots = int(rng.integers(2, 13))
@@ -75,11 +96,23 @@ def trial(job: tuple[int, list[str], list[str], bool, bool]) -> dict[str, Any]:
     if turning:
         bound = turn_bound(slots(shape, robots - 1, spacing), lead, v_max, omega_max)
         turn = round(float(rng.uniform(-1.0, 1.0)) * bound, 4)
+    offsets: tuple[tuple[float, float], ...] = ()
+    if given:
+        offsets = tuple(given_slots(rng, robots - 1, spacing))
+        shape = GIVEN_SLOTS
+        controller = "fl" if rng.random() < 0.3 and all(l > 0.0 for _, l in offsets) else "vss"
+        if turning:
+            bound = turn_bound(list(offsets), lead, v_max, omega_max)
+            turn = round(float(rng.uniform(-1.0, 1.0)) * bound, 4)
     spec = FleetSpec(
         shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=0.0 if parked else lead,
-        range=comm_range, duration=600.0, assign=assign, lead_turn=turn,
+        range=comm_range, duration=600.0, assign=assign, lead_turn=turn, offsets=offsets,
     )  # fmt: skip
-    scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)
+    try:
+        scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)
+    except ScenarioError as error:
+        return {"seed": seed, "command": f"formation scenario {spec.command}", "controller": controller,
+                "refused": str(error)}  # fmt: skip
     result = simulate(scenario)
     return {
         "seed": seed,
@@ -109,15 +142,20 @@ def main() -> int:
     parser.add_argument("--json", help="write every trial's result here")
     parser.add_argument("--turning", action="store_true", help="the leader turns too (see above)")
     parser.add_argument("--parked", action="store_true", help="the leader stands still (see above)")
+    parser.add_argument("--given-slots", action="store_true", help="random slots, no shape's (see above)")
     args = parser.parse_args()
     if args.turning and args.parked:
         parser.error("--turning and --parked: a leader that turns on the spot is neither")
     started = time.perf_counter()
     jobs = [
-        (seed, args.set, args.fault, args.turning, args.parked)
+        (seed, args.set, args.fault, args.turning, args.parked, args.given_slots)
         for seed in range(args.first_seed, args.first_seed + args.trials)
     ]
     results = run_trials(trial, jobs, args.jobs)
+    refused = [r for r in results if "refused" in r]
+    if refused:
+        print(f"refused by the loader: {len(refused)} (seeds {', '.join(str(r['seed']) for r in refused)})")
+    results = [r for r in results if "refused" not in r]
     for law in ("vss", "fl"):
         rows = [r for r in results if r["controller"] == law]
         if not rows:

@@ -503,14 +503,27 @@ def _cmd_certs(args: argparse.Namespace) -> int:
 def _cmd_scenario(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from formation.deploy.generate import FleetSpec, out_of_reach, scenario_toml
+    from formation.deploy.generate import GIVEN_SLOTS, FleetSpec, out_of_reach, scenario_toml, slot_points
     from formation.deploy.scenario import scenario_from_text
     from formation.protocol.body import Body
 
-    if args.robots < 2:
-        raise ScenarioError("--robots", "N", f"needs at least 2 robots (a leader and a follower), got {args.robots}")
-    if not args.spacing > 0:
-        raise ScenarioError("--spacing", "S", f"must be > 0, got {args.spacing:g}")
+    offsets = tuple((r, l) for r, l in args.slot or ())
+    if (args.shape is None) == (not offsets):
+        raise ScenarioError("--shape", "SHAPE", "give a --shape or the slots one by one (--slot R L), not both")
+    shape = args.shape or GIVEN_SLOTS
+    robots = args.robots if args.robots is not None or not offsets else len(offsets) + 1
+    if robots is None:
+        raise ScenarioError("--robots", "N", f"is needed with --shape {shape}")
+    if robots < 2:
+        raise ScenarioError("--robots", "N", f"needs at least 2 robots (a leader and a follower), got {robots}")
+    spacing = args.spacing
+    if spacing is None and offsets:
+        points = [(0.0, 0.0), *slot_points(offsets)]
+        spacing = min(math.dist(p, q) for i, p in enumerate(points) for q in points[i + 1 :])
+    if spacing is None:
+        raise ScenarioError("--spacing", "S", f"is needed with --shape {shape}")
+    if not spacing > 0:
+        raise ScenarioError("--spacing", "S", f"must be > 0, got {spacing:g}")
     v_max, omega_max = args.limits if args.limits else (None, 1.0)
     if v_max is None and not args.lead_speed > 0:
         raise ScenarioError(
@@ -527,14 +540,14 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     if not math.isfinite(args.lead_turn):
         raise ScenarioError("--lead-turn", "W", f"must be finite, got {args.lead_turn:g}")
     spec = FleetSpec(
-        args.shape, args.robots, args.spacing, tuple(args.scatter) if args.scatter else None, args.seed,
+        shape, robots, spacing, tuple(args.scatter) if args.scatter else None, args.seed,
         v_max, omega_max, args.lead_speed, args.range, args.duration, args.dt, body, name=Path(args.out).stem,
-        assign=args.assign, tolerance=args.tolerance, lead_turn=args.lead_turn,
+        assign=args.assign, tolerance=args.tolerance, lead_turn=args.lead_turn, offsets=offsets,
     )  # fmt: skip
     text = scenario_toml(spec)
     written = scenario_from_text(text, args.out, Path(args.out).stem)  # what is written must load
     Path(args.out).write_text(text)
-    print(f"scenario: {args.out}: {args.robots} robots in a {args.shape}, {args.spacing:g} m apart")
+    print(f"scenario: {args.out}: {robots} robots {spec.description}")
     if unlinked := out_of_reach(written):
         print(
             f"scenario: {args.out}: note: {', '.join(unlinked)} start with no chain of neighbours within "
@@ -703,9 +716,16 @@ def build_parser() -> argparse.ArgumentParser:
     from formation.deploy.generate import SHAPES
 
     gen = sub.add_parser("scenario", help="write a complete scenario for a formation shape from random starts")
-    gen.add_argument("--shape", required=True, choices=SHAPES)
-    gen.add_argument("--robots", required=True, type=int, metavar="N", help="robots, the leader included")
-    gen.add_argument("--spacing", required=True, type=float, metavar="S", help="metres between neighbouring slots")
+    gen.add_argument("--shape", choices=SHAPES, help="the slots' shape (or give them one by one with --slot)")
+    gen.add_argument(
+        "--slot", action="append", nargs=2, type=float, metavar=("R", "L"),
+        help="a follower's slot (r to the right of the leader, l behind it), in priority order (repeatable)",
+    )  # fmt: skip
+    gen.add_argument("--robots", type=int, metavar="N", help="robots, the leader included (with --slot: slots + 1)")
+    gen.add_argument(
+        "--spacing", type=float, metavar="S",
+        help="metres between neighbouring slots (with --slot it only sizes the start box: the slots' nearest pair)",
+    )  # fmt: skip
     gen.add_argument("--scatter", nargs=2, type=float, metavar=("W", "H"), help="start box (m), centred on the slots")
     gen.add_argument("--seed", type=int, default=0, help="seed of the start poses (0)")
     gen.add_argument("--limits", nargs=2, type=float, metavar=("V", "W"), help="v_max, omega_max (2 x lead speed, 1)")

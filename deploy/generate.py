@@ -7,8 +7,9 @@ distance from the leader: the nearest slot is filled by the robot of highest pri
 to which slot is the assignment of least total squared distance (so that no two straight paths cross), or
 random with `assign = "random"`.
 
-Slots are VR offsets (r, l): r to the right of the reference, l behind it (docs/derivations.md), so a slot
-is never ahead of the reference (sliding-mode VR tracking needs |r| + l > 0).
+Slots are VR offsets (r, l): r to the right of the reference, l behind it (docs/derivations.md). A shape's
+slots are never ahead of the reference; slots given one by one (`--slot R L`, shape "slots") may be, within
+what the laws allow (|r| + l > 0 for sliding-mode VR tracking, l > 0 for feedback linearization).
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ if TYPE_CHECKING:
     from formation.deploy.scenario import Scenario
 
 SHAPES = ("column", "line", "wedge", "grid", "circle")
+GIVEN_SLOTS = "slots"
+"""The shape of a spec whose slots are given one by one (`FleetSpec.offsets`, `--slot R L`)."""
 START_MARGIN = 1.0
 """Metres beyond 2(D + d) between any two start positions."""
 BOX_ROOM = 2.0
@@ -73,6 +76,16 @@ def slots(shape: str, followers: int, spacing: float) -> list[tuple[float, float
     return [(round(r, 6), round(l, 6)) for r, l in out]
 
 
+def _given_slots_valid(offsets: Sequence[tuple[float, float]], robots: int) -> None:
+    if not offsets:
+        raise ScenarioError("--slot", "R L", "give at least one slot, or a --shape")
+    if robots != len(offsets) + 1:
+        raise ScenarioError("--robots", "N", f"is {robots}, but {len(offsets)} slots make {len(offsets) + 1} robots")
+    for r, l in offsets:
+        if not (math.isfinite(r) and math.isfinite(l)):
+            raise ScenarioError("--slot", "R L", f"must be finite, got {r:g} {l:g}")
+
+
 def slot_points(offsets: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
     """Where the slots are at t = 0, with the leader at the origin heading +x: (x, y) = (-l, -r)."""
     return [(-l, -r) for r, l in offsets]
@@ -109,12 +122,30 @@ class FleetSpec:
     """Metres from its slot within which a follower counts as converged."""
     lead_turn: float = 0.0
     """The leader's turn rate (rad/s): it drives a circle of radius lead_speed / lead_turn, the formation with it."""
+    offsets: tuple[tuple[float, float], ...] = ()
+    """With shape GIVEN_SLOTS, the followers' slots (r, l) in priority order; `spacing` only sizes the start box."""
+
+    @property
+    def slot_offsets(self) -> list[tuple[float, float]]:
+        """The followers' slots, in priority order: the given ones, or the shape's, nearest to the leader first."""
+        if self.shape == GIVEN_SLOTS:
+            return list(self.offsets)
+        return slots(self.shape, self.robots - 1, self.spacing)
+
+    @property
+    def description(self) -> str:
+        if self.shape == GIVEN_SLOTS:
+            return "on slots given one by one"
+        return f"in a {self.shape}, {self.spacing:g} m apart"
 
     @property
     def command(self) -> str:
         """The `formation scenario` options that write this spec (the defaults left out), every number exact."""
         default = FleetSpec(self.shape, self.robots, self.spacing)
-        words = [f"--shape {self.shape}", f"--robots {self.robots}", f"--spacing {_exact(self.spacing)}"]
+        if self.shape == GIVEN_SLOTS:
+            words = [f"--slot {_exact(r)} {_exact(l)}" for r, l in self.offsets] + [f"--spacing {_exact(self.spacing)}"]
+        else:
+            words = [f"--shape {self.shape}", f"--robots {self.robots}", f"--spacing {_exact(self.spacing)}"]
         if self.scatter is not None:
             words.append(f"--scatter {_exact(self.scatter[0])} {_exact(self.scatter[1])}")
         if self.v_max is not None or self.omega_max != default.omega_max:
@@ -288,10 +319,13 @@ def scenario_toml(spec: FleetSpec) -> str:
     """The scenario file's text: every section written out, so that the file says what the run does."""
     from formation.deploy.scenario import closest_unsafe_slots, unheard_slot  # here: the command line stays light
 
-    offsets = slots(spec.shape, spec.robots - 1, spec.spacing)
+    offsets = spec.slot_offsets
+    if spec.shape == GIVEN_SLOTS:
+        _given_slots_valid(offsets, spec.robots)
     if (pair := closest_unsafe_slots([(0.0, 0.0), *offsets], spec.body)) is not None:
+        flag, what = ("--slot", "R L") if spec.shape == GIVEN_SLOTS else ("--spacing", "S")
         raise ScenarioError(
-            "--spacing", "S", f"slots {pair[2]:.4g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
+            flag, what, f"slots {pair[2]:.4g} m apart are within 2(D + d) = {spec.body.unsafe_distance:g} m: "
             "a formation whose pairs are unsafe can never settle",
         )  # fmt: skip
     if (unheard := unheard_slot([(0.0, 0.0), *offsets], spec.range, 0)) is not None:
@@ -314,7 +348,7 @@ def scenario_toml(spec: FleetSpec) -> str:
     sup, safety = SupervisorParams(), SafetyParams()
     name = spec.name or f"{spec.shape}{spec.robots}"
     lines = [
-        f"# {spec.robots} robots in a {spec.shape}, {spec.spacing:g} m apart, from random starts (seed {spec.seed}).",
+        f"# {spec.robots} robots {spec.description}, from random starts (seed {spec.seed}).",
         f"# Written by `formation scenario {spec.command}`.",
         "[run]",
         f'name = "{name}"',

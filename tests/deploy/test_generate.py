@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from formation.deploy.generate import (
+    GIVEN_SLOTS,
     SHAPES,
     FleetSpec,
     least_cost_assignment,
@@ -18,6 +19,7 @@ from formation.deploy.generate import (
     slots,
 )
 from formation.deploy.scenario import bundled, load_scenario, scenario_from_text
+from formation.deploy.simulate import simulate
 from formation.protocol.errors import ScenarioError
 from tests.conftest import Cli
 
@@ -143,7 +145,6 @@ def test_robots_with_no_chain_of_neighbours_in_range_to_the_leader_are_named() -
 
 def test_a_fleet_of_small_robots_is_written_to_its_own_scale_and_forms() -> None:
     # Bodies of 0.15 m, slots 1.2 m apart, 0.2 m/s: the starts keep 2(D + d) + 1 m, the file its body and tolerance.
-    from formation.deploy.simulate import simulate
     from formation.protocol.body import Body
 
     spec = FleetSpec("wedge", 5, 1.2, seed=1, v_max=0.5, omega_max=2.0, lead_speed=0.2, duration=200.0,
@@ -169,3 +170,50 @@ def test_the_printed_command_writes_the_same_scenario_to_the_last_digit(tmp_path
     out = tmp_path / "again.toml"
     assert main(["scenario", *shlex.split(spec.command), "--out", str(out)]) == 0
     assert out.read_text() == scenario_toml(dataclasses.replace(spec, name="again"))
+
+
+def test_given_slots_print_a_command_that_writes_the_same_scenario(tmp_path: Path) -> None:
+    import dataclasses
+    import shlex
+
+    from formation.deploy.cli import main
+
+    spec = FleetSpec(
+        GIVEN_SLOTS, 4, 13.123456789, None, 7, offsets=((10.123456789, 15.0), (-10.0, 15.5), (14.25, -8.0)),
+        lead_turn=0.0123456789,
+    )  # fmt: skip
+    assert spec.slot_offsets == [(10.123456789, 15.0), (-10.0, 15.5), (14.25, -8.0)]  # in the order given
+    out = tmp_path / "again.toml"
+    assert main(["scenario", *shlex.split(spec.command), "--out", str(out)]) == 0
+    assert out.read_text() == scenario_toml(dataclasses.replace(spec, name="again"))
+
+
+def test_a_formation_with_a_slot_ahead_of_the_leader_forms() -> None:
+    # A kite: two slots behind, one ahead and to the right, which no shape has (VSS: |r| + l = 6 > 0).
+    spec = FleetSpec(GIVEN_SLOTS, 4, 12.0, None, 3, offsets=((10.0, 15.0), (-10.0, 15.0), (14.0, -8.0)), duration=150.0)
+    sc = scenario_from_text(scenario_toml(spec), "generated", "kite")
+    assert [f.offset for f in sc.followers] == [(10.0, 15.0), (-10.0, 15.0), (14.0, -8.0)]
+    doc = simulate(sc).summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+
+
+@pytest.mark.parametrize(
+    ("words", "flag", "problem"),
+    [
+        (["--shape", "wedge", "--slot", "1", "20", "--robots", "2", "--spacing", "9"], "--shape", "not both"),
+        (["--robots", "3", "--spacing", "9"], "--shape", "give a --shape"),
+        (["--shape", "wedge", "--spacing", "9"], "--robots", "is needed"),
+        (["--slot", "10", "15", "--robots", "3"], "--robots", "1 slots make 2 robots"),
+        (["--slot", "10", "15", "--slot", "12", "16"], "--slot", "within 2(D + d)"),
+        (["--slot", "10", "15", "--slot", "-10", "15", "--range", "15"], "--range", "no chain of slots"),
+    ],
+)
+def test_bad_slot_options_say_one_line_naming_the_option(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], words: list[str], flag: str, problem: str
+) -> None:
+    from formation.deploy.cli import main
+
+    assert main(["scenario", *words, "--out", str(tmp_path / "x.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"formation: error: {flag}") and problem in err, err
+    assert not (tmp_path / "x.toml").exists()

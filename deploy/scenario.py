@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
-from formation.agents.geometry import fastest_slot, slot_point
+from formation.agents.geometry import fastest_slot, slot_point, slot_speed
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
@@ -392,6 +392,8 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
     if check_formation:  # after the lead speed's own check: without a turn every slot moves at the lead speed
         _slots_within_limits(robots, limits, source)
     _sampled_loops_converge(run.dt, vss, orientation, ll, fl, park, source)
+    if check_formation:
+        _sampled_headings_settle(robots, run.dt, source)
     ids = {r.id for r in robots}
 
     chan = top.table("channel")
@@ -598,6 +600,25 @@ def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: st
             source, f"robots[{followers[k].id}].offset", f"puts its slot where it moves at {speed:.3g} m/s on the lead "
             f"turn ({turn:g} rad/s), above limits.v_max = {limits.v_max:g} m/s: it could never keep its slot",
         )  # fmt: skip
+
+
+def _sampled_headings_settle(robots: Sequence[RobotSpec], dt: float, source: str) -> None:
+    """VR tracking leaves the heading error to its zero dynamics, de/dt = -(u / det) sin(e), with u the slot's speed
+    and det = |r| + l (VSS) or l (FL): like every other loop, its sampled factor 1 - u dt / det must stay in (0, 1)
+    (docs/derivations.md, "Time step"). A slot near the line det = 0 needs a short dt."""
+    leader = next(r for r in robots if r.role == "leader")
+    for robot in robots:
+        if robot.role != "follower":
+            continue
+        r, l = robot.offset
+        det, name = (l, "l") if robot.controller == "fl" else (abs(r) + l, "|r| + l")
+        speed = slot_speed(*leader.velocity, r, l)
+        if speed * dt >= det:
+            raise ScenarioError(
+                source, f"robots[{robot.id}].offset", f"{name} = {det:.4g} m is too small for dt = {dt:g} s: VR "
+                f"tracking turns the heading to the slot's at {speed / det:.3g} /s (the slot's speed {speed:.3g} m/s "
+                f"over {name}), which the sampled loop overshoots every tick; use dt < {det / speed:.3g} s",
+            )  # fmt: skip
 
 
 def _sampled_loops_converge(

@@ -187,6 +187,27 @@ def test_fl_vr_heading_zero_dynamics_turn_the_robot_round_for_a_slot_ahead(l: fl
         assert heading_error > math.pi / 2
 
 
+@pytest.mark.parametrize("law", ["vss", "fl"])
+@pytest.mark.parametrize(("factor", "settles"), [(0.5, True), (1.0, True), (2.5, False)])
+def test_a_slot_near_the_singular_line_needs_a_short_tick(law: str, factor: float, settles: bool) -> None:
+    """The heading's zero dynamics de/dt = -(v_r / det) sin(e), det = |r| + l (VSS) or l (FL), sampled every dt: with
+    v_r dt / det = 2.5 the closed loop diverges, at 1 and below it settles (the loader refuses factors >= 1)."""
+    r, l = (10.0, -9.9) if law == "vss" else (0.0, 0.1)
+    det, v_r = (abs(r) + l if law == "vss" else l), 2.0
+    dt = factor * det / v_r
+    lead = (0.0, 0.0, 0.0)
+    pose = (*desired_slot(*lead, r, l), 0.05)
+    for _ in range(3000):
+        u = (
+            vss_vr(pose, lead, (v_r, 0.0), r, l, VSS)
+            if law == "vss"
+            else fl_vr(pose, lead, (v_r, 0.0), r, l, FlGains())
+        )
+        pose, lead = arc_step(*pose, *u, dt), arc_step(*lead, v_r, 0.0, dt)
+    off = math.dist(pose[:2], desired_slot(*lead, r, l))
+    assert (off < 1e-6 and abs(wrap_angle(pose[2] - lead[2])) < 1e-6) == settles, off
+
+
 def test_orientation_reaching_law_along_a_closed_loop_trajectory() -> None:
     """S = e + lam int(e) obeys dS/dt = -eta1 sat(S/eps) - eta2 S on the discrete closed loop."""
     gains = OrientationGains()

@@ -99,6 +99,11 @@ ROBOT_CASES = [
         "robots[F2].offset",
         "l = -12 with controller 'fl'",
     ),
+    (
+        ("offset = [0.0, 15.0]", "offset = [10.0, -9.99]"),  # 2.5 m/s x 0.01 s against |r| + l = 0.01 m
+        "robots[F2].offset",
+        "|r| + l = 0.01 m is too small for dt = 0.01 s",
+    ),
     (('role = "leader"', 'role = "boss"'), "robots[R].role", "must be one of"),
     (("velocity = [2.5, 0.0]", "velocity = [2.5, 0.0]\noffset = [1.0, 1.0]"), "robots[R].offset", "only followers"),
     (("pose = [50.0, -15.0, 0.0]", "pose = [50.0, -15.0]"), "robots[F2].pose", "array of 3"),

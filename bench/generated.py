@@ -23,8 +23,9 @@ With --given-slots the slots are no shape's: each is drawn (after the other draw
 +-3 spacings and l within -1.5 to 4 spacings, ahead of the leader too, redrawn while it is within 8.5 m of
 the leader or of a slot drawn before it, or breaks the law's rule (|r| + l > 0 for VSS); they are ordered by
 distance from the leader, and FL takes 30 % of the sets whose every l > 0 (`formation scenario --slot R L ...`
-writes them). A trial the loader refuses (a range that leaves some slot with no chain of slots to the
-leader's) is counted apart, as refused.
+writes them), and the turn of --turning is drawn after them. A trial the loader refuses (any rule: a range
+that leaves some slot with no chain of slots to the leader's, a slot whose heading the tick overshoots) is
+counted apart, as refused, with its seed.
 """
 
 from __future__ import annotations

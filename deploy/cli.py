@@ -503,7 +503,14 @@ def _cmd_certs(args: argparse.Namespace) -> int:
 def _cmd_scenario(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from formation.deploy.generate import GIVEN_SLOTS, FleetSpec, out_of_reach, scenario_toml, slot_points
+    from formation.deploy.generate import (
+        GIVEN_SLOTS,
+        FleetSpec,
+        given_slots_valid,
+        out_of_reach,
+        scenario_toml,
+        slot_points,
+    )
     from formation.deploy.scenario import scenario_from_text
     from formation.protocol.body import Body
 
@@ -514,6 +521,10 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     robots = args.robots if args.robots is not None or not offsets else len(offsets) + 1
     if robots is None:
         raise ScenarioError("--robots", "N", f"is needed with --shape {shape}")
+    if offsets:
+        given_slots_valid(offsets, robots)  # before the spacing is made from them
+    if not args.range > 0:
+        raise ScenarioError("--range", "R", f"must be > 0, got {args.range:g}")
     if robots < 2:
         raise ScenarioError("--robots", "N", f"needs at least 2 robots (a leader and a follower), got {robots}")
     spacing = args.spacing

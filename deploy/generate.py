@@ -76,14 +76,19 @@ def slots(shape: str, followers: int, spacing: float) -> list[tuple[float, float
     return [(round(r, 6), round(l, 6)) for r, l in out]
 
 
-def _given_slots_valid(offsets: Sequence[tuple[float, float]], robots: int) -> None:
+def given_slots_valid(offsets: Sequence[tuple[float, float]], robots: int) -> None:
+    """Slots given one by one, checked as the options that gave them (the laws' own rules are the loader's)."""
     if not offsets:
         raise ScenarioError("--slot", "R L", "give at least one slot, or a --shape")
     if robots != len(offsets) + 1:
         raise ScenarioError("--robots", "N", f"is {robots}, but {len(offsets)} slots make {len(offsets) + 1} robots")
-    for r, l in offsets:
+    for k, (r, l) in enumerate(offsets):
         if not (math.isfinite(r) and math.isfinite(l)):
             raise ScenarioError("--slot", "R L", f"must be finite, got {r:g} {l:g}")
+        if r == 0.0 and l == 0.0:
+            raise ScenarioError("--slot", "R L", "0 0 puts the follower on the leader: not a formation")
+        if (r, l) in offsets[:k]:
+            raise ScenarioError("--slot", "R L", f"{r:g} {l:g} is given twice")
 
 
 def slot_points(offsets: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -317,11 +322,15 @@ def _turn_within_limits(spec: FleetSpec, offsets: Sequence[tuple[float, float]],
 
 def scenario_toml(spec: FleetSpec) -> str:
     """The scenario file's text: every section written out, so that the file says what the run does."""
-    from formation.deploy.scenario import closest_unsafe_slots, unheard_slot  # here: the command line stays light
+    from formation.deploy.scenario import (  # here: the command line stays light
+        closest_unsafe_slots,
+        unheard_problem,
+        unheard_slot,
+    )
 
     offsets = spec.slot_offsets
     if spec.shape == GIVEN_SLOTS:
-        _given_slots_valid(offsets, spec.robots)
+        given_slots_valid(offsets, spec.robots)
     if (pair := closest_unsafe_slots([(0.0, 0.0), *offsets], spec.body)) is not None:
         flag, what = ("--slot", "R L") if spec.shape == GIVEN_SLOTS else ("--spacing", "S")
         raise ScenarioError(
@@ -329,11 +338,7 @@ def scenario_toml(spec: FleetSpec) -> str:
             "a formation whose pairs are unsafe can never settle",
         )  # fmt: skip
     if (unheard := unheard_slot([(0.0, 0.0), *offsets], spec.range, 0)) is not None:
-        raise ScenarioError(
-            "--range", "R", f"{spec.range:g} m leaves slot F{unheard[0]} with no chain of slots within range to the "
-            f"leader's (the nearest joined slot is {unheard[1]:.4g} m away): a formation in which a robot hears "
-            "nobody can never be held",
-        )  # fmt: skip
+        raise ScenarioError("--range", "R", unheard_problem(spec.range, f"F{unheard[0]}", unheard[1]))
     poses = start_poses(spec, offsets)
     if spec.assign == "nearest":
         points = slot_points(offsets)

@@ -489,12 +489,6 @@ def _robots(top: Table, source: str) -> tuple[RobotSpec, ...]:
                 raise t.fail("offset", "r = l = 0 puts the follower on the reference: not a formation")
             if controller == "fl" and l == 0.0:
                 raise t.fail("offset", "l = 0 with controller 'fl': feedback-linearization VR tracking needs l != 0")
-            if controller == "fl" and l < 0.0:
-                # Zero dynamics of FL tracking: de/dt = -v_r sin(e) / l, so a slot ahead (l < 0) turns the robot round.
-                raise t.fail(
-                    "offset", f"l = {l:g} with controller 'fl': feedback-linearization VR tracking of a slot ahead of "
-                    "the reference turns the robot round (its heading error grows as -v_r sin(e) / l); use 'vss'",
-                )  # fmt: skip
             if controller == "vss" and abs(r) + l <= 0.0:
                 raise t.fail("offset", f"|r| + l = {abs(r) + l:g}: sliding-mode VR tracking needs |r| + l > 0")
             robots.append(RobotSpec(rid, role, priority, pose, offset=(r, l), controller=controller))
@@ -554,11 +548,15 @@ def _formation_in_range(robots: Sequence[RobotSpec], comm_range: float, source: 
     leader = next(i for i, r in enumerate(robots) if r.role == "leader")
     found = unheard_slot([r.offset for r in robots], comm_range, leader)
     if found is not None:
-        raise ScenarioError(
-            source, "channel.range", f"{comm_range:g} m leaves the slot of {robots[found[0]].id} with no chain of "
-            f"slots within range to {robots[leader].id}'s (the nearest joined slot is {found[1]:.3f} m away): a "
-            "formation in which a robot hears nobody can never be held",
-        )  # fmt: skip
+        raise ScenarioError(source, "channel.range", unheard_problem(comm_range, robots[found[0]].id, found[1]))
+
+
+def unheard_problem(comm_range: float, robot: str, gap: float) -> str:
+    """What a range that leaves `robot`'s slot unjoined (`unheard_slot`) is told, by the loader and the generator."""
+    return (
+        f"{comm_range:g} m leaves the slot of {robot} with no chain of slots within range to the leader's (the nearest "
+        f"joined slot is {gap:.4g} m away): a formation in which a robot hears nobody can never be held"
+    )
 
 
 def _formation_is_safe(robots: Sequence[RobotSpec], body: Body, source: str) -> None:
@@ -603,14 +601,24 @@ def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: st
 
 
 def _sampled_headings_settle(robots: Sequence[RobotSpec], dt: float, source: str) -> None:
-    """VR tracking leaves the heading error to its zero dynamics, de/dt = -(u / det) sin(e), with u the slot's speed
-    and det = |r| + l (VSS) or l (FL): like every other loop, its sampled factor 1 - u dt / det must stay in (0, 1)
-    (docs/derivations.md, "Time step"). A slot near the line det = 0 needs a short dt."""
+    """VR tracking leaves the heading error to its zero dynamics, de/dt = -(u / det) sin(e) on a straight lead at
+    speed u, with det = |r| + l (VSS) or l (FL): they must decay (FL: l > 0), and like every other loop their
+    sampled factor 1 - u dt / det must stay in (0, 1) (docs/derivations.md, "Time step"). A slot near the line
+    det = 0 needs a short dt."""
     leader = next(r for r in robots if r.role == "leader")
     for robot in robots:
         if robot.role != "follower":
             continue
         r, l = robot.offset
+        if robot.controller == "fl" and l < 0.0:
+            # FL's zero dynamics de/dt = -v_r sin(e) / l grow for a slot ahead: the robot turns round (either way).
+            raise ScenarioError(
+                source, f"robots[{robot.id}].offset", f"l = {l:g} with controller 'fl': feedback-linearization VR "
+                "tracking of a slot ahead of the reference turns the robot round (its heading error grows as "
+                "-v_r sin(e) / l); use 'vss'",
+            )  # fmt: skip
+        if leader.velocity[1] != 0.0:
+            continue  # on a lead turn the rate is not u / det (docs/derivations.md, "Time step"): not checked
         det, name = (l, "l") if robot.controller == "fl" else (abs(r) + l, "|r| + l")
         speed = slot_speed(*leader.velocity, r, l)
         if speed * dt >= det:

@@ -90,7 +90,7 @@ def test_the_command_writes_a_file_that_simulate_runs(cli: Cli, tmp_path: Path) 
     unheard = cli("scenario", "--shape", "column", "--robots", "4", "--spacing", "20", "--range", "19.5",
                   "--out", str(tmp_path / "unheard.toml"))  # fmt: skip
     assert unheard.returncode == 2 and unheard.stderr.count("\n") == 1, unheard.stderr
-    assert "--range" in unheard.stderr and "slot F1 with no chain of slots" in unheard.stderr
+    assert "--range" in unheard.stderr and "the slot of F1 with no chain of slots" in unheard.stderr
     small = tmp_path / "small.toml"
     made = cli("scenario", "--shape", "column", "--robots", "3", "--spacing", "1", "--body", "0.15", "0.1", "0.05",
                "--tolerance", "0.05", "--limits", "0.5", "2", "--lead-speed", "0.2", "--out", str(small))  # fmt: skip
@@ -206,6 +206,10 @@ def test_a_formation_with_a_slot_ahead_of_the_leader_forms() -> None:
         (["--slot", "10", "15", "--robots", "3"], "--robots", "1 slots make 2 robots"),
         (["--slot", "10", "15", "--slot", "12", "16"], "--slot", "within 2(D + d)"),
         (["--slot", "10", "15", "--slot", "-10", "15", "--range", "15"], "--range", "no chain of slots"),
+        (["--slot", "nan", "15"], "--slot", "must be finite"),
+        (["--slot", "0", "0"], "--slot", "on the leader"),
+        (["--slot", "10", "15", "--slot", "10", "15"], "--slot", "given twice"),
+        (["--slot", "10", "15", "--range", "nan"], "--range", "must be > 0"),
     ],
 )
 def test_bad_slot_options_say_one_line_naming_the_option(

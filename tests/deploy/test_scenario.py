@@ -258,6 +258,28 @@ def test_a_slot_that_moves_faster_than_the_motors_on_the_lead_turn_is_rejected()
     assert scenario_from_text(text, "log", "column", check_formation=False).limits.v_max == 3.0
 
 
+def test_the_heading_and_range_rules_are_formation_rules_that_a_log_is_read_without() -> None:
+    column = bundled("column").read_text()
+    ahead_fl = column.replace('offset = [0.0, 15.0]\ncontroller = "vss"', 'offset = [10.0, -12.0]\ncontroller = "fl"')
+    near_singular = column.replace("offset = [0.0, 15.0]", "offset = [10.0, -9.99]")
+    short_range = column + "\n[channel]\nrange = 14.9\n"
+    for text, key in (
+        (ahead_fl, "robots[F2].offset"),
+        (near_singular, "robots[F2].offset"),
+        (short_range, "channel.range"),
+    ):
+        with pytest.raises(ScenarioError) as info:
+            scenario_from_text(text, "file", "column")
+        assert info.value.key == key
+        assert len(scenario_from_text(text, "log", "column", check_formation=False).robots) == 3
+
+
+def test_the_tick_rule_is_not_applied_on_a_lead_turn() -> None:
+    # The same near-singular slot on a turn: there the heading's rate is not u / (|r| + l), and it is not checked.
+    turning = ["robots.F2.offset=[10.0, -9.99]", "robots.R.velocity=[2.5, 0.01]"]
+    assert load_scenario(bundled("column"), turning).followers[1].offset == (10.0, -9.99)
+
+
 def test_slot_tracking_is_on_by_default_and_off_with_the_paper_rules() -> None:
     assert load_scenario(bundled("column")).supervisor.slot_tracking
     assert not load_scenario(bundled("column"), ["supervisor.slot_tracking=false"]).supervisor.slot_tracking

@@ -225,6 +225,33 @@ def vr_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Pe
     return vss_vr(pose, ref_pose, u_r, r, l, cfg.vss, velocity)
 
 
+def heading_settling_rate(cfg: AgentConfig, step: float = 1e-6) -> float:
+    """How fast VR tracking's zero dynamics turn the heading to the slot's while the formation keeps the lead
+    velocity: -d(omega)/d(theta) of the law itself on the manifold where its output is zero (FL: the VR point on the
+    tracked one; VSS: S = 0), by central difference. On a straight lead at u it is u / (|r| + l) (VSS) or u / l (FL);
+    negative when the heading turns away (docs/derivations.md, "Time step")."""
+    v, omega = cfg.lead_velocity
+    reference = Peer("", 0.0, 0.0, 0.0, v, omega, 0.0)
+    phi = cfg.slot_angle
+    tracked, _ = turning_reference(0.0, 0.0, 0.0, v, omega, *cfg.offset, phi)
+    ahead = _turn_on_zero_output(cfg, reference, phi, tracked, step)
+    behind = _turn_on_zero_output(cfg, reference, phi, tracked, -step)
+    return -(ahead - behind) / (2.0 * step)
+
+
+def _turn_on_zero_output(
+    cfg: AgentConfig, reference: Peer, phi: float, tracked: tuple[float, float, float], e: float
+) -> float:
+    """The VR law's omega for a robot heading e off the tracked pose, placed where the law's output is zero."""
+    r, l = cfg.offset
+    theta = tracked[2] + e
+    c, s = math.cos(theta), math.sin(theta)
+    # S = 0 puts the VR point e |r| (sin, -cos) off the tracked one (S_1 = e_x - e |r| s, S_2 = e_y + e |r| c).
+    lift = 0.0 if cfg.controller == "fl" else e * abs(r)
+    x_v, y_v = tracked[0] + lift * s, tracked[1] - lift * c
+    return vr_command(cfg, (x_v + r * s - l * c, y_v - r * c - l * s, theta), reference, phi)[1]
+
+
 def approach_command(cfg: AgentConfig, pose: tuple[float, float, float], reference: Peer, phi: float) -> Vec2:
     """The castor tracks the point D ahead of the slot (the VRR) along the slot's heading, moving with it: the
     control point then comes to the slot as the heading turns to the slot's own heading."""

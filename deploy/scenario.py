@@ -16,8 +16,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig
-from formation.agents.geometry import fastest_slot, slot_point, slot_speed
+from formation.agents.agent import CONTROLLERS, DEFAULT_MAX_AGE, AgentConfig, heading_settling_rate
+from formation.agents.geometry import fastest_slot, slot_point
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
 from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
@@ -392,8 +392,6 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
     if check_formation:  # after the lead speed's own check: without a turn every slot moves at the lead speed
         _slots_within_limits(robots, limits, source)
     _sampled_loops_converge(run.dt, vss, orientation, ll, fl, park, source)
-    if check_formation:
-        _sampled_headings_settle(robots, run.dt, source)
     ids = {r.id for r in robots}
 
     chan = top.table("channel")
@@ -431,7 +429,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
     top.finish()
     channel_faults = tuple(f for f in faults if f.is_channel)
     channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations), delay, loss, channel_faults)
-    return Scenario(
+    scenario = Scenario(
         name=name,
         source=source,
         run=run,
@@ -450,6 +448,9 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         document=copy.deepcopy(doc),
         faults=faults,
     )
+    if check_formation:
+        _sampled_headings_settle(scenario, source)
+    return scenario
 
 
 def _robots(top: Table, source: str) -> tuple[RobotSpec, ...]:
@@ -600,15 +601,13 @@ def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: st
         )  # fmt: skip
 
 
-def _sampled_headings_settle(robots: Sequence[RobotSpec], dt: float, source: str) -> None:
-    """VR tracking leaves the heading error to its zero dynamics, de/dt = -(u / det) sin(e) on a straight lead at
-    speed u, with det = |r| + l (VSS) or l (FL): they must decay (FL: l > 0), and like every other loop their
-    sampled factor 1 - u dt / det must stay in (0, 1) (docs/derivations.md, "Time step"). A slot near the line
-    det = 0 needs a short dt."""
-    leader = next(r for r in robots if r.role == "leader")
-    for robot in robots:
-        if robot.role != "follower":
-            continue
+def _sampled_headings_settle(scenario: Scenario, source: str) -> None:
+    """VR tracking leaves the heading error to its zero dynamics, which settle at `heading_settling_rate` (u / det on
+    a straight lead at u, det = |r| + l for VSS, l for FL): an FL slot ahead (l < 0) turns the robot round, and like
+    every other loop the sampled factor 1 - rate dt must stay below 1 (docs/derivations.md, "Time step"). A slot
+    near the line det = 0 needs a short dt. A slot that stands still is parked, not VR-tracked."""
+    dt = scenario.run.dt
+    for robot in scenario.followers:
         r, l = robot.offset
         if robot.controller == "fl" and l < 0.0:
             # FL's zero dynamics de/dt = -v_r sin(e) / l grow for a slot ahead: the robot turns round (either way).
@@ -617,15 +616,17 @@ def _sampled_headings_settle(robots: Sequence[RobotSpec], dt: float, source: str
                 "tracking of a slot ahead of the reference turns the robot round (its heading error grows as "
                 "-v_r sin(e) / l); use 'vss'",
             )  # fmt: skip
-        if leader.velocity[1] != 0.0:
-            continue  # on a lead turn the rate is not u / det (docs/derivations.md, "Time step"): not checked
-        det, name = (l, "l") if robot.controller == "fl" else (abs(r) + l, "|r| + l")
-        speed = slot_speed(*leader.velocity, r, l)
-        if speed * dt >= det:
+        cfg = scenario.agent_config(robot.id)
+        if cfg.parked:
+            continue
+        rate = heading_settling_rate(cfg)
+        if rate * dt >= 1.0:
+            name = "l" if robot.controller == "fl" else "|r| + l"
+            det = l if robot.controller == "fl" else abs(r) + l
             raise ScenarioError(
                 source, f"robots[{robot.id}].offset", f"{name} = {det:.4g} m is too small for dt = {dt:g} s: VR "
-                f"tracking turns the heading to the slot's at {speed / det:.3g} /s (the slot's speed {speed:.3g} m/s "
-                f"over {name}), which the sampled loop overshoots every tick; use dt < {det / speed:.3g} s",
+                f"tracking turns the heading to the slot's at {rate:.3g} /s, which the sampled loop overshoots every "
+                f"tick; use dt < {1.0 / rate:.3g} s",
             )  # fmt: skip
 
 

@@ -274,10 +274,14 @@ def test_the_heading_and_range_rules_are_formation_rules_that_a_log_is_read_with
         assert len(scenario_from_text(text, "log", "column", check_formation=False).robots) == 3
 
 
-def test_the_tick_rule_is_not_applied_on_a_lead_turn() -> None:
-    # The same near-singular slot on a turn: there the heading's rate is not u / (|r| + l), and it is not checked.
-    turning = ["robots.F2.offset=[10.0, -9.99]", "robots.R.velocity=[2.5, 0.01]"]
-    assert load_scenario(bundled("column"), turning).followers[1].offset == (10.0, -9.99)
+def test_the_tick_rule_takes_the_rate_on_a_lead_turn_from_the_law() -> None:
+    # Inside the turn F2's slot moves at 0.08 m/s, which over l = 0.04 m would pass at dt = 0.05 s (factor 0.1);
+    # the law's own rate there is 50 /s (factor 2.5). At dt = 0.01 s (factor 0.5) it is accepted.
+    turning = ["robots.F2.offset=[-12.0, 0.04]", "robots.F2.controller=fl", "robots.R.velocity=[2.0, 0.16]"]
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), [*turning, "run.dt=0.05"])
+    assert info.value.key == "robots[F2].offset" and "at 50 /s" in info.value.problem, info.value.problem
+    assert load_scenario(bundled("column"), turning).followers[1].offset == (-12.0, 0.04)
 
 
 def test_slot_tracking_is_on_by_default_and_off_with_the_paper_rules() -> None:

@@ -23,7 +23,8 @@ With --given-slots the slots are no shape's: each is drawn (after the other draw
 +-3 spacings and l within -1.5 to 4 spacings, ahead of the leader too, redrawn while it is within 8.5 m of
 the leader or of a slot drawn before it, or breaks the law's rule (|r| + l > 0 for VSS); they are ordered by
 distance from the leader, and FL takes 30 % of the sets whose every l > 0 (`formation scenario --slot R L ...`
-writes them), and the turn of --turning is drawn after them. A trial the loader refuses (any rule: a range
+writes them), and the turn of --turning after them, so a seed has the same slots with and without it. A
+trial the loader refuses (any rule: a range
 that leaves some slot with no chain of slots to the leader's, a slot whose heading the tick overshoots) is
 counted apart, as refused, with its seed.
 """
@@ -93,18 +94,15 @@ def trial(job: tuple[Any, ...]) -> dict[str, Any]:
     comm_range = math.inf if rng.random() < 0.4 else float(rng.uniform(3.0, 8.0)) * spacing
     assign = "random" if rng.random() < 0.3 else "nearest"
     controller = "fl" if rng.random() < 0.3 and shape in FL_SHAPES else "vss"
-    turn = 0.0
-    if turning:
-        bound = turn_bound(slots(shape, robots - 1, spacing), lead, v_max, omega_max)
-        turn = round(float(rng.uniform(-1.0, 1.0)) * bound, 4)
     offsets: tuple[tuple[float, float], ...] = ()
-    if given:
+    if given:  # drawn where a shape's turn would be: a seed's slots are the same with --turning and without
         offsets = tuple(given_slots(rng, robots - 1, spacing))
         shape = GIVEN_SLOTS
         controller = "fl" if rng.random() < 0.3 and all(l > 0.0 for _, l in offsets) else "vss"
-        if turning:
-            bound = turn_bound(list(offsets), lead, v_max, omega_max)
-            turn = round(float(rng.uniform(-1.0, 1.0)) * bound, 4)
+    turn = 0.0
+    if turning:
+        bound = turn_bound(list(offsets) if given else slots(shape, robots - 1, spacing), lead, v_max, omega_max)
+        turn = round(float(rng.uniform(-1.0, 1.0)) * bound, 4)
     spec = FleetSpec(
         shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=0.0 if parked else lead,
         range=comm_range, duration=600.0, assign=assign, lead_turn=turn, offsets=offsets,

@@ -541,7 +541,8 @@ def unheard_slot(offsets: Sequence[tuple[float, float]], comm_range: float, lead
     lost = unlinked(points, comm_range, leader)
     if not lost:
         return None
-    joined = [p for i, p in enumerate(points) if i not in lost]
+    unjoined = set(lost)
+    joined = [p for i, p in enumerate(points) if i not in unjoined]
     return min(((i, min(math.dist(points[i], p) for p in joined)) for i in lost), key=lambda item: (item[1], item[0]))
 
 

@@ -236,12 +236,12 @@ def test_far_from_its_slot_a_robot_turns_at_omega_max_and_keeps_its_speed() -> N
     assert (near.command.v, near.command.omega) == f1.limits.scale(*asked)
 
 
-@pytest.mark.parametrize("controller", ["vss", "fl"])
-@pytest.mark.parametrize("offset", [(10.0, -9.9), (0.0, 15.0), (8.0, 3.0), (-12.0, 20.0)])
+@pytest.mark.parametrize(
+    ("controller", "offset"),
+    [("vss", (10.0, -9.9)), *((law, o) for law in ("vss", "fl") for o in ((0.0, 15.0), (8.0, 3.0), (-12.0, 20.0)))],
+)
 def test_the_heading_settles_at_u_over_det_on_a_straight_lead(controller: str, offset: tuple[float, float]) -> None:
     r, l = offset
-    if controller == "fl" and l <= 0.0:
-        return
     cfg = replace(scenario("column").agent_config("F1"), offset=offset, controller=controller, lead_velocity=(2.0, 0.0))
     det = l if controller == "fl" else abs(r) + l
     assert heading_settling_rate(cfg) == pytest.approx(2.0 / det, rel=1e-6)

@@ -36,6 +36,8 @@ class SupervisorParams:
     tracking of the reference, which settles off the slot on a turn and short of it by a still reference."""
 
 
+_VR_TRACKING = ("vr", "orientation")
+"""The tracking modes VR tracking works in: from these a robot goes back to `approach` only beyond `approach` m."""
 APPROACH_ALIGNED = math.radians(20.0)
 """Heading error below which an approaching robot near its slot hands over to VR tracking."""
 BAND = 1_000_000
@@ -115,7 +117,10 @@ def tracking_mode(
     far = params.approach
     abs_e = abs(e_theta)
     # The approach ends near the slot with the heading aligned: VR tracking then starts where it converges fast.
-    if slot_distance > far or (previous == "approach" and (slot_distance > 0.5 * far or abs_e > APPROACH_ALIGNED)):
+    # A robot released from a conflict or a hold hands over the same way: VR tracking from 5-7 m with its heading
+    # 60-86 deg off reversed at full speed round a tight turn's centre (docs/reactive.md, "Approaching the slot").
+    approaching = previous == "approach" or (far < math.inf and previous not in _VR_TRACKING)
+    if slot_distance > far or (approaching and (slot_distance > 0.5 * far or abs_e > APPROACH_ALIGNED)):
         return "approach"
     if abs_e >= params.orientation_enter or (previous == "orientation" and abs_e > params.orientation_exit):
         return "orientation"

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from formation.agents.geometry import desired_slot
-from formation.agents.supervisor import Peer, SupervisorParams, SupervisorState, decide
+from formation.agents.supervisor import Peer, SupervisorParams, SupervisorState, decide, tracking_mode
 
 FRESH = SupervisorState()
 # The paper's rules: D = 3, d = 1, delta = 0.3 (unsafe at 8, clearance 11.3), no lookahead, no dwell.
@@ -177,3 +177,34 @@ def test_lookahead_at_the_reference_stops_at_the_slot() -> None:
     # Nor does the slot excuse a robot already within 2(D + d).
     _, inside = run((93.0, 0.0, 0.0), offset, cmd=(0.0, 0.0), params=BEYOND, priority=1)
     assert inside.mode == "ll_reference"
+
+
+APPROACHING = SupervisorParams(approach=10.0)
+
+
+@pytest.mark.parametrize(
+    ("previous", "distance", "e_deg", "expected"),
+    [
+        ("vr", 12.0, 0.0, "approach"),  # beyond `approach`: from any mode
+        ("approach", 7.0, 0.0, "approach"),  # hysteresis: kept until within half of it ...
+        ("approach", 3.0, 30.0, "approach"),  # ... and aligned within 20 degrees
+        ("approach", 3.0, 10.0, "vr"),
+        ("vr", 7.0, 70.0, "vr"),  # VR tracking goes back to approach only beyond `approach`
+        ("orientation", 7.0, 100.0, "orientation"),
+        ("ll_reference", 7.0, 70.0, "approach"),  # released from an l-l mode, far or misaligned: approach
+        ("ll_follower", 3.0, 30.0, "approach"),
+        ("ll_safe", 3.0, 10.0, "vr"),  # near and aligned: VR tracking, as before
+        ("hold", 7.0, 0.0, "approach"),
+    ],
+)
+def test_tracking_mode_approaches_after_a_conflict_until_near_and_aligned(
+    previous: str, distance: float, e_deg: float, expected: str
+) -> None:
+    assert tracking_mode(APPROACHING, previous, math.radians(e_deg), distance) == expected
+
+
+@pytest.mark.parametrize(
+    ("previous", "e_deg", "expected"), [("ll_reference", 70.0, "vr"), ("hold", 100.0, "orientation")]
+)
+def test_without_an_approach_distance_no_mode_approaches(previous: str, e_deg: float, expected: str) -> None:
+    assert tracking_mode(P, previous, math.radians(e_deg), 7.0) == expected

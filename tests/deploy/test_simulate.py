@@ -338,6 +338,19 @@ def test_slow_turning_followers_far_from_their_slots_do_not_crawl_behind_the_for
     assert "approach" in doc["robots"]["F5"]["modes_used"]
 
 
+def test_a_follower_near_a_tight_turns_centre_leaves_it_for_its_slot() -> None:
+    # bench/generated.py --turning seed 5074: the leader drives a 7.9 m circle and the slot lies on it. Released from
+    # ll_reference near the centre with its heading 60-86 degrees off, VR tracking reversed at full speed, and F1
+    # cycled through four modes round the centre for 600 s, 7.7 m off.
+
+    spec = FleetSpec(
+        "wedge", 2, 11.05822604895357, seed=5074, v_max=7.148778227488713, omega_max=1.1563794073895088,
+        lead_speed=2.476131581044293, range=87.04598460621776, assign="random", lead_turn=-0.3135, duration=60.0,
+    )  # fmt: skip
+    doc = simulate(scenario_from_text(scenario_toml(spec), "generated", "wedge2")).summary()
+    assert doc["contacts"] == 0 and doc["converged"], {k: r["final_error"] for k, r in doc["robots"].items()}
+
+
 def test_a_stop_flag_set_without_its_interrupted_still_ends_a_logged_simulation(tmp_path: Path) -> None:
 
     out = tmp_path / "cut.mcap"

@@ -65,12 +65,18 @@ class FlGains:
 @dataclass(frozen=True, slots=True)
 class ParkGains:
     """Parking at a slot that stands still (`park`): the distance's rate gamma, the bearing's k, the weight h of the
-    slot's heading in the Lyapunov function. Near the goal the bearings obey a' = -k a - gamma h t, t' = gamma a:
-    k = 2, gamma^2 h = 1 puts both poles at -1, faster than the distance's -gamma, so the heading settles first."""
+    slot's heading in the Lyapunov function, and heading_within, the distance (m) within which that heading counts.
+    Near the goal the bearings obey a' = -k a - gamma h t, t' = gamma a: k = 2, gamma^2 h = 1 puts both poles at -1,
+    faster than the distance's -gamma, so the heading settles first."""
 
     gamma: float = 0.5
     k: float = 2.0
     h: float = 4.0
+    heading_within: float = 0.5
+
+    def heading_weight(self, distance: float) -> float:
+        """h within heading_within of the goal, 0 beyond: far out the robot drives to the point on a straight path."""
+        return self.h if distance <= self.heading_within else 0.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -186,7 +192,9 @@ def park(pose_i: Pose, goal: Pose, gains: ParkGains) -> Vec2:
     goal's heading, e' = -v cos(alpha), alpha' = v sin(alpha) / e - omega, theta' = v sin(alpha) / e; the commands
     v = gamma e cos(alpha), omega = k alpha + gamma cos(alpha) sin(alpha) (alpha + h theta) / alpha make
     V = (e^2 + alpha^2 + h theta^2) / 2 decrease as -gamma e^2 cos(alpha)^2 - k alpha^2. VR tracking cannot do
-    this: its heading error decays at v_r / (|r| + l), not at all when the reference stands still.
+    this: its heading error decays at v_r / (|r| + l), not at all when the reference stands still. Beyond
+    `heading_within` h is 0 (the slot's heading swung the path into neighbours); e' = -gamma e cos(alpha)^2 <= 0 under
+    either weight, so a robot crosses into the full law once (docs/derivations.md, "Parking").
     """
     dx, dy = goal[0] - pose_i[0], goal[1] - pose_i[1]
     e = math.hypot(dx, dy)
@@ -199,7 +207,8 @@ def park(pose_i: Pose, goal: Pose, gains: ParkGains) -> Vec2:
     theta = wrap_angle(bearing - goal[2])
     c = math.cos(alpha)
     sinc = math.sin(alpha) / alpha if alpha != 0.0 else 1.0
-    return gains.gamma * e * c, gains.k * alpha + gains.gamma * c * sinc * (alpha + gains.h * theta)
+    h = gains.heading_weight(e)
+    return gains.gamma * e * c, gains.k * alpha + gains.gamma * c * sinc * (alpha + h * theta)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -413,6 +413,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         f"gamma = {park.gamma!r}",
         f"k = {park.k!r}",
         f"h = {park.h!r}",
+        f"heading_within = {park.heading_within!r}",
         "",
         "[[robots]]",
         'id = "R"',

@@ -376,6 +376,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
             gamma=t.number("gamma", _PARK.gamma, low=0.0, strict_low=True),
             k=t.number("k", _PARK.k, low=0.0, strict_low=True),
             h=t.number("h", _PARK.h, low=0.0, strict_low=True),
+            heading_within=t.number("heading_within", _PARK.heading_within, low=0.0, finite=False),
         ),
     )
     gains.finish()

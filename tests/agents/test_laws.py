@@ -324,25 +324,59 @@ def park_lyapunov(pose: Pose, goal: Pose, gains: ParkGains) -> float:
     e = math.hypot(goal[0] - pose[0], goal[1] - pose[1])
     bearing = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
     alpha, theta = wrap_angle(bearing - pose[2]), wrap_angle(bearing - goal[2])
-    return 0.5 * (e * e + alpha * alpha + gains.h * theta * theta)
+    return 0.5 * (e * e + alpha * alpha + gains.heading_weight(e) * theta * theta)
 
 
 def test_park_makes_its_lyapunov_function_decrease_as_derived() -> None:
-    """dV/dt by central differences along the commanded arc equals -gamma e^2 cos(alpha)^2 - k alpha^2."""
+    """dV/dt by central differences along the commanded arc equals -gamma e^2 cos(alpha)^2 - k alpha^2, with the
+    slot's heading weighed (e <= heading_within) and not (beyond)."""
     gains, rng, h = ParkGains(), np.random.default_rng(3), 1e-6
-    for _ in range(200):
+    weighed = 0
+    for _ in range(400):
         goal = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
-        pose = (float(rng.uniform(-80, 80)), float(rng.uniform(-80, 80)), float(rng.uniform(-math.pi, math.pi)))
-        e = math.hypot(goal[0] - pose[0], goal[1] - pose[1])
-        alpha = wrap_angle(math.atan2(goal[1] - pose[1], goal[0] - pose[0]) - pose[2])
-        if abs(abs(alpha) - math.pi) < 1e-3 or e < 1.0:
-            continue  # the bearing's wrap: V is discontinuous there
+        e, direction = 10.0 ** float(rng.uniform(-2, 2)), float(rng.uniform(-math.pi, math.pi))
+        pose = (goal[0] - e * math.cos(direction), goal[1] - e * math.sin(direction), float(rng.uniform(-3.14, 3.14)))
+        alpha = wrap_angle(direction - pose[2])
+        if abs(abs(alpha) - math.pi) < 1e-3 or abs(e - gains.heading_within) < 1e-3:
+            continue  # the bearing's wrap and the weight's step: V is discontinuous there
+        weighed += e <= gains.heading_within
         u = park(pose, goal, gains)
         rate = (
             park_lyapunov(arc_step(*pose, *u, h), goal, gains) - park_lyapunov(arc_step(*pose, *u, -h), goal, gains)
         ) / (2 * h)
         expected = -gains.gamma * e * e * math.cos(alpha) ** 2 - gains.k * alpha * alpha
         assert rate == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert 100 < weighed < 300
+
+
+def test_park_never_takes_a_robot_back_out_of_the_distance_its_goals_heading_counts_within() -> None:
+    """e' = -gamma e cos(alpha)^2 under either weight: along bounded, sampled 0.05 s arcs the distance grows by at
+    most the arc's second-order term (2e-6 of it measured), and a robot that has come within heading_within stays."""
+    gains, rng, motors = ParkGains(), np.random.default_rng(11), Limits(v_max=5.0, omega_max=1.0)
+    entered = 0
+    for _ in range(40):
+        goal = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(-math.pi, math.pi)))
+        pose = (float(rng.uniform(-80, 80)), float(rng.uniform(-80, 80)), float(rng.uniform(-math.pi, math.pi)))
+        distance, inside = math.hypot(pose[0] - goal[0], pose[1] - goal[1]), False
+        for _ in range(int(120 / 0.05)):
+            pose = arc_step(*pose, *motors.scale(*park(pose, goal, gains)), 0.05)
+            now = math.hypot(pose[0] - goal[0], pose[1] - goal[1])
+            assert now <= distance * (1.0 + 1e-5)
+            assert not (inside and now > gains.heading_within)
+            inside, distance = inside or now <= gains.heading_within, now
+        entered += inside
+    assert entered == 40
+
+
+def test_park_with_an_unbounded_heading_distance_is_the_published_law() -> None:
+    goal, pose = (3.0, -2.0, 1.0), (-20.0, 15.0, -2.5)
+    e = math.hypot(goal[0] - pose[0], goal[1] - pose[1])
+    bearing = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
+    alpha, theta = wrap_angle(bearing - pose[2]), wrap_angle(bearing - goal[2])
+    gains = ParkGains(heading_within=math.inf)
+    expected_omega = gains.k * alpha + gains.gamma * math.cos(alpha) * math.sin(alpha) / alpha * (alpha + 4.0 * theta)
+    assert park(pose, goal, gains) == pytest.approx((gains.gamma * e * math.cos(alpha), expected_omega), rel=1e-12)
+    assert park(pose, goal, ParkGains())[1] != pytest.approx(expected_omega, rel=1e-3)
 
 
 @pytest.mark.parametrize("seed", range(3))

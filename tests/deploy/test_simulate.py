@@ -309,6 +309,22 @@ def test_a_formation_around_a_parked_leader_parks_in_its_slots(shape: str) -> No
         assert abs(heading) < 1e-3, rid
 
 
+@pytest.mark.parametrize(("heading_within", "converges"), [("0.5", True), ("inf", False)])
+def test_a_slot_just_beyond_the_safety_distance_of_a_parked_leader_is_parked_in(
+    heading_within: str, converges: bool
+) -> None:
+    # bench/generated.py --parked seed 87: F1's slot is 0.7 m beyond 2(D + d) of the leader. With the slot's heading
+    # weighed from the start (inf, the published law) the path swung within 2(D + d) and F1 cycled with ll_reference.
+    spec = FleetSpec(
+        "line", 6, 8.675183183500552, seed=87, v_max=11.106007809520996, omega_max=1.3391944291763629,
+        lead_speed=0.0, range=28.450849550761944, assign="random", duration=60.0,
+    )  # fmt: skip
+    overrides = [f"gains.park.heading_within={heading_within}"]
+    doc = simulate(scenario_from_text(scenario_toml(spec), "generated", "line", overrides)).summary()
+    assert doc["contacts"] == 0
+    assert doc["converged"] is converges, {k: r["final_error"] for k, r in doc["robots"].items()}
+
+
 @pytest.mark.parametrize("name", ["column", "line"])
 def test_without_a_turn_slot_tracking_changes_nothing_to_the_bit(name: str) -> None:
     ours = simulate(scenario(name, "run.duration=60"))

@@ -3,8 +3,9 @@
     python bench/engine.py [--trials 100] [--workers 2] [--repeat 3]
 
 Builds the compiled engine (deploy/compiled.py; once per source version, cached), then in the same run:
-- `formation simulate column --json` end to end (process start to exit), best of --repeat: interpreted, with
-  `--engine compiled` (the process restarts itself on the build) and with the build on PYTHONPATH;
+- `formation simulate column --json` end to end (process start to exit), best of --repeat: interpreted
+  (`--engine python`), with `--engine compiled` and with no `--engine` (the build being cached; both restart the
+  process on it) and with the build on PYTHONPATH;
 - `formation sweep column --trials N --json` on --workers local processes, per engine;
 and checks that both engines give the same documents apart from `wall_time` (it exits 1 if not). The ratio
 compiled / interpreted is the gain; the issue's targets (simulate <= 1 s, 1000 trials <= 60 s on two cores)
@@ -48,11 +49,12 @@ def main() -> int:
     engines = {"python": env, "compiled": {**env, "PYTHONPATH": str(where)}}
     same = True
 
-    # The compiled engine both ways: `--engine compiled` (the process restarts itself on the build) and the
-    # build on PYTHONPATH (no restart).
+    # The compiled engine three ways: `--engine compiled` and the default with the build cached (the process
+    # restarts itself on the build) and the build on PYTHONPATH (no restart).
     ways = {
-        "python": ([], env),
+        "python": (["--engine", "python"], env),
         "compiled": (["--engine", "compiled"], env),
+        "default": ([], env),
         "PYTHONPATH": ([], engines["compiled"]),
     }
     sims: dict[str, float] = {}
@@ -63,17 +65,22 @@ def main() -> int:
             wall, docs[name] = timed(["simulate", "column", "--json", *extra], engine_env)
             walls.append(wall)
         sims[name] = min(walls)
-    same &= docs["python"] == docs["compiled"] == docs["PYTHONPATH"]
+    same &= docs["python"] == docs["compiled"] == docs["default"] == docs["PYTHONPATH"]
     print(f"simulate column.toml end to end (best of {args.repeat}), target <= 1 s:")
     for name, wall in sims.items():
-        label = {"compiled": "compiled (--engine compiled)", "PYTHONPATH": "compiled (build on PYTHONPATH)"}
-        print(f"  {label.get(name, name):31} {wall:6.2f} s")
+        label = {
+            "python": "interpreted (--engine python)",
+            "compiled": "compiled (--engine compiled)",
+            "default": "compiled (no --engine, cached)",
+            "PYTHONPATH": "compiled (build on PYTHONPATH)",
+        }
+        print(f"  {label[name]:31} {wall:6.2f} s")
     print(f"  compiled / interpreted speed: {sims['python'] / sims['compiled']:.2f}x; same summary: {same}")
 
     sweep = ["sweep", "column", "--trials", str(args.trials), "--workers", str(args.workers), "--json"]
     sweeps: dict[str, float] = {}
     for name in engines:
-        extra = ["--engine", "compiled"] if name == "compiled" else []
+        extra = ["--engine", name]
         sweeps[name], docs[name] = timed([*sweep, *extra], env)
     same_sweep = docs["python"] == docs["compiled"]
     same &= same_sweep

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 
+from formation.deploy.compiled import engine
 from formation.deploy.scenario import bundled, load_scenario
 from formation.deploy.simulate import simulate
 from formation.world.model import integrate
@@ -35,7 +36,8 @@ def main() -> int:
             times.append(time.perf_counter() - started)
         return times
 
-    walls = timed([sys.executable, "-m", "formation.deploy.cli", "simulate", str(path)])
+    # The engine this process runs, as the in-process figures below (a cached build would be used otherwise).
+    walls = timed([sys.executable, "-m", "formation.deploy.cli", "simulate", str(path), "--engine", engine()])
     helps = min(timed([sys.executable, "-m", "formation.deploy.cli", "--help"]))
     floor = min(timed([sys.executable, "-c", "pass"]))
     sc = load_scenario(path)

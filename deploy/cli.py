@@ -104,8 +104,7 @@ def _scenario_path(args: argparse.Namespace) -> str:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    if args.engine is not None:
-        _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: it may become another process
+    _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: it may become another process
     from formation.deploy.scenario import load_scenario
     from formation.deploy.simulate import simulate
     from formation.world.faults import refuse_process_faults
@@ -123,21 +122,32 @@ SWITCHED = "FORMATION_SWITCHED_ENGINE"
 """Set in the environment of a command that `_on_engine` restarted on a build: it must then run compiled."""
 
 
-def _on_engine(wanted: str, who: str, argv: Sequence[str]) -> None:
+def _on_engine(wanted: str | None, who: str, argv: Sequence[str]) -> None:
     """Make this process run the wanted engine: asked for the compiled one while interpreted, it becomes the same
     command (`argv`) started from the build (built now if the cache lacks it), once; otherwise it must be
-    running it already."""
+    running it already. Asked for none, it runs compiled if this version's build is cached (`cached_build`),
+    interpreted if not: the two give the same numbers, so only the speed depends on the cache."""
     import os
 
-    from formation.deploy.compiled import build, child_command, engine, require_engine
+    from formation.deploy.compiled import build, cached_build, child_command, require_engine, running_compiled
 
-    if wanted == "compiled" and engine() == "python" and SWITCHED not in os.environ:
-        command = [*child_command(build(quiet=False), environment=True), *argv]
+    switched = SWITCHED in os.environ
+    target = None
+    if wanted is None and not switched:
+        if running_compiled():
+            return
+        target = cached_build()
+        if target is None:
+            return
+    elif wanted == "compiled" and not switched and not running_compiled():
+        target = build(quiet=False)
+    if target is not None:
+        command = [*child_command(target, environment=True), *argv]
         sys.stdout.flush()
         sys.stderr.flush()
         os.execve(command[0], command, {**os.environ, SWITCHED: "1"})  # same pid: signals, exit code
-    hint = "its build did not load compiled" if wanted == "compiled" else "PYTHONPATH holds a compiled build"
-    require_engine(wanted, who, hint)
+    hint = "its build did not load compiled" if wanted != "python" else "PYTHONPATH holds a compiled build"
+    require_engine(wanted or "compiled", who, hint)
     os.environ.pop(SWITCHED, None)  # done: nothing this process starts inherits it
 
 
@@ -579,7 +589,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from formation.deploy.compiled import build, engine
+    from formation.deploy.compiled import build, cached_build, engine
     from formation.deploy.scenario import load_scenario
     from formation.deploy.sweep import dask_executor, heatmap, local_executor, parse_axis, sweep
     from formation.world.faults import refuse_process_faults
@@ -593,14 +603,16 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise ScenarioError("--workers", "N", f"must be at least 1, got {args.workers}")
     path = _scenario_path(args)
     refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
-    # By default the engine this process runs; a cluster's workers run their own install, interpreted.
-    chosen = args.engine or ("python" if args.scheduler else engine())
+    # By default the engine this process runs, or this version's cached build (the same numbers, faster); a
+    # cluster's workers run their own install, interpreted.
+    cached = cached_build() if args.engine is None and not args.scheduler and engine() == "python" else None
+    chosen = args.engine or ("python" if args.scheduler else "compiled" if cached else engine())
     if args.scheduler and chosen == "compiled":
         raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")
     if args.scheduler:
         executor = dask_executor(args.scheduler)
     else:
-        executor = local_executor(args.workers, build(quiet=False) if chosen == "compiled" else None)
+        executor = local_executor(args.workers, cached or (build(quiet=False) if chosen == "compiled" else None))
     started = time.perf_counter()  # after the build: wall_time is the sweep's own
     doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, chosen)
     doc["wall_time"] = time.perf_counter() - started
@@ -691,8 +703,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", metavar="FILE.mcap", help="also write the run's messages to an MCAP log")
     sim.add_argument(
         "--engine", choices=ENGINES,
-        help="compiled: the same core compiled by mypyc (built once into the cache); default: the engine this "
-        "process runs (interpreted, unless PYTHONPATH holds a build)",
+        help="compiled: the same core compiled by mypyc (built once into the cache); python: interpreted; default: "
+        "compiled if `formation compile` has built these sources (or PYTHONPATH holds a build), else interpreted",
     )  # fmt: skip
     sim.set_defaults(handler=_cmd_simulate)
 
@@ -787,8 +799,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:8786)")
     swp.add_argument(
         "--engine", choices=ENGINES,
-        help="compiled: the same core compiled by mypyc, built once into the cache (default: the engine this "
-        "process runs, python unless a build is on PYTHONPATH)",
+        help="compiled: the same core compiled by mypyc, built once into the cache (default: compiled if "
+        "`formation compile` has built these sources or a build is on PYTHONPATH, else python; python on a cluster)",
     )  # fmt: skip
     swp.add_argument("--out", default="sweep.png", metavar="PNG", help="heatmap file, with --vary (sweep.png)")
     swp.add_argument("--json", action="store_true", help="print one JSON document")

@@ -306,6 +306,27 @@ def prune_unused(root: Path, now: float) -> list[Path]:
     return removed
 
 
+def cached_build(root: Path | None = None) -> Path | None:
+    """The complete build of this installation's sources, if one is in the cache already (`formation compile`, or
+    an earlier `--engine compiled`); never builds. None without mypyc too: a build can only be keyed with it."""
+    try:
+        target = (root or cache_root()) / build_key(_sources())
+    except CompileError:
+        return None
+    if not (target / DONE).exists():
+        return None
+    _mark_used(target)
+    return target
+
+
+def running_compiled() -> bool:
+    """Whether this process would import the agent step from a compiled build, without importing it."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("formation.agents.agent")
+    return spec is not None and not str(spec.origin).endswith(".py")
+
+
 def engine() -> str:
     """Which engine this process is running: "compiled" when the agent step was imported from a mypyc build
     (whose use it then marks, as `build` does: a process started from PYTHONPATH never calls `build`)."""

@@ -24,9 +24,11 @@ from formation.deploy.compiled import (
     _sources,
     build,
     build_key,
+    cached_build,
     engine,
     native_inits,
     prune_unused,
+    running_compiled,
 )
 from formation.deploy.scenario import bundled
 from formation.deploy.sweep import Job, trial
@@ -199,6 +201,28 @@ def test_using_a_build_marks_it_used(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert prune_unused(tmp_path, time.time()) == []
 
 
+def test_a_cached_build_is_found_only_when_complete_and_never_built(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(subprocess, "run", _no_mypyc)
+    assert cached_build(tmp_path) is None
+    interrupted = tmp_path / build_key(_sources())
+    interrupted.mkdir()
+    assert cached_build(tmp_path) is None  # no DONE: an interrupted build is never used
+    (interrupted / DONE).write_text("")
+    long_ago = time.time() - UNUSED_BUILD - 60.0
+    os.utime(interrupted / DONE, (long_ago, long_ago))
+    assert cached_build(tmp_path) == interrupted
+    assert time.time() - (interrupted / DONE).stat().st_mtime < 60.0  # marked used, like build()
+    assert not running_compiled()
+
+    def no_mypy() -> str:
+        raise CompileError("no mypyc")
+
+    monkeypatch.setattr("formation.deploy.compiled._mypy_version", no_mypy)
+    assert cached_build(tmp_path) is None  # without mypyc no build can be keyed: interpreted
+
+
 @pytest.mark.process
 def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, fleet: Fleet, tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
@@ -234,7 +258,7 @@ def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, 
     assert " passed" in codec.stdout and "skipped" not in codec.stdout, codec.stdout[-500:]
 
     args = ("simulate", "column", "--set", "run.duration=60", "--json")
-    interpreted = cli(*args, env=env)
+    interpreted = cli(*args, "--engine", "python", env=env)
     compiled = cli(*args, env=compiled_env)
     assert interpreted.returncode == 0 and compiled.returncode == 0, interpreted.stderr + compiled.stderr
     assert _without_wall_time(compiled.stdout) == _without_wall_time(interpreted.stdout)
@@ -242,15 +266,23 @@ def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, 
     switched = cli(*args, "--engine", "compiled", env=env)
     assert switched.returncode == 0 and "building" not in switched.stderr, switched.stderr
     assert _without_wall_time(switched.stdout) == _without_wall_time(interpreted.stdout)
+    # With no --engine, the build of these sources in the cache is used: the same numbers, and it is marked used.
+    os.utime(build / DONE, (long_ago, long_ago))
+    default = cli(*args, env=env)
+    assert default.returncode == 0 and "building" not in default.stderr, default.stderr
+    assert _without_wall_time(default.stdout) == _without_wall_time(interpreted.stdout)
+    assert time.time() - (build / DONE).stat().st_mtime < 60.0
     refused = cli(*args, "--engine", "python", env=compiled_env)
     assert refused.returncode == 1 and refused.stderr.count("\n") == 1 and "compiled engine" in refused.stderr
 
     sweep = ("sweep", "column", "--trials", "4", "--seed", "3", "--set", "run.duration=40", "--json")
-    python_doc = cli(*sweep, env=env)
+    python_doc = cli(*sweep, "--engine", "python", env=env)
     compiled_doc = cli(*sweep, "--engine", "compiled", env=env)  # builds nothing: the cache has it
+    default_doc = cli(*sweep, env=env)  # the cached build too
     assert python_doc.returncode == 0 and compiled_doc.returncode == 0, python_doc.stderr + compiled_doc.stderr
-    assert "building" not in compiled_doc.stderr
+    assert "building" not in compiled_doc.stderr + default_doc.stderr
     assert _without_wall_time(compiled_doc.stdout) == _without_wall_time(python_doc.stdout)
+    assert _without_wall_time(default_doc.stdout) == _without_wall_time(python_doc.stdout)
 
     # The world and every robot as processes on the build (each refuses to start on another engine).
     run = fleet.cli(

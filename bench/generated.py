@@ -27,6 +27,11 @@ writes them), and the turn of --turning after them, so a seed has the same slots
 trial the loader refuses (any rule: a range
 that leaves some slot with no chain of slots to the leader's, a slot whose heading the tick overshoots) is
 counted apart, as refused, with its seed.
+
+With --scale F the robots are F times the paper's size (D = 3F, d = F, delta = 0.3F) and every length and speed
+drawn is F times as large (spacing, lead speed and so v_max, range, the slots, the tolerance 0.5F), the rates
+(omega_max, the lead turn) unchanged: the same fleets at another size, which the scenario's default margins
+follow (`Body.scale`). The failure lines print `--body` and `--tolerance` then.
 """
 
 from __future__ import annotations
@@ -63,32 +68,36 @@ def turn_bound(offsets: list[tuple[float, float]], lead: float, v_max: float, om
     return low
 
 
-def given_slots(rng: np.random.Generator, followers: int, spacing: float) -> list[tuple[float, float]]:
-    """Random slots, ahead of the leader too, none within 8.5 m of the leader or of another, |r| + l > 0."""
+def given_slots(
+    rng: np.random.Generator, followers: int, spacing: float, apart: float = 8.5
+) -> list[tuple[float, float]]:
+    """Random slots, ahead of the leader too, none within `apart` m of the leader or of another, |r| + l > 0."""
     drawn: list[tuple[float, float]] = []
     while len(drawn) < followers:
         r, l = float(rng.uniform(-3.0, 3.0)) * spacing, float(rng.uniform(-1.5, 4.0)) * spacing
         r, l = round(r, 3), round(l, 3)
-        if abs(r) + l > 0.0 and all(math.dist((r, l), p) > 8.5 for p in [(0.0, 0.0), *drawn]):
+        if abs(r) + l > 0.0 and all(math.dist((r, l), p) > apart for p in [(0.0, 0.0), *drawn]):
             drawn.append((r, l))
     return sorted(drawn, key=lambda p: (math.hypot(*p), p))
 
 
 def trial(job: tuple[Any, ...]) -> dict[str, Any]:
-    """One trial: job = (seed, overrides, faults, turning, parked[, given slots])."""
+    """One trial: job = (seed, overrides, faults, turning, parked[, given slots[, scale]])."""
     from formation.deploy.generate import GIVEN_SLOTS, FleetSpec, out_of_reach, scenario_toml, slots
     from formation.deploy.scenario import scenario_from_text
     from formation.deploy.simulate import simulate
+    from formation.protocol.body import Body
     from formation.protocol.errors import ScenarioError
     from formation.protocol.messages import MODES
 
     seed, overrides, faults, turning, parked = job[:5]
     given = len(job) > 5 and bool(job[5])
+    scale = float(job[6]) if len(job) > 6 else 1.0  # every length and speed drawn, times this; rates unchanged
     rng = np.random.default_rng(np.random.SeedSequence([2026, seed]))
     shape = SHAPES[int(rng.integers(len(SHAPES)))]
     robots = int(rng.integers(2, 13))
-    spacing = float(rng.uniform(8.5, 25.0))
-    lead = float(rng.uniform(0.5, 4.0))
+    spacing = float(rng.uniform(8.5, 25.0)) * scale
+    lead = float(rng.uniform(0.5, 4.0)) * scale
     v_max = float(rng.uniform(1.5, 3.0)) * lead
     omega_max = float(rng.uniform(0.5, 2.0))
     comm_range = math.inf if rng.random() < 0.4 else float(rng.uniform(3.0, 8.0)) * spacing
@@ -96,7 +105,7 @@ def trial(job: tuple[Any, ...]) -> dict[str, Any]:
     controller = "fl" if rng.random() < 0.3 and shape in FL_SHAPES else "vss"
     offsets: tuple[tuple[float, float], ...] = ()
     if given:  # drawn where a shape's turn would be: a seed's slots are the same with --turning and without
-        offsets = tuple(given_slots(rng, robots - 1, spacing))
+        offsets = tuple(given_slots(rng, robots - 1, spacing, 8.5 * scale))
         shape = GIVEN_SLOTS
         controller = "fl" if rng.random() < 0.3 and all(l > 0.0 for _, l in offsets) else "vss"
     turn = 0.0
@@ -106,6 +115,7 @@ def trial(job: tuple[Any, ...]) -> dict[str, Any]:
     spec = FleetSpec(
         shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=0.0 if parked else lead,
         range=comm_range, duration=600.0, assign=assign, lead_turn=turn, offsets=offsets,
+        body=Body(3.0 * scale, 1.0 * scale, 0.3 * scale) if scale != 1.0 else Body(), tolerance=0.5 * scale,
     )  # fmt: skip
     try:
         scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)
@@ -142,12 +152,13 @@ def main() -> int:
     parser.add_argument("--turning", action="store_true", help="the leader turns too (see above)")
     parser.add_argument("--parked", action="store_true", help="the leader stands still (see above)")
     parser.add_argument("--given-slots", action="store_true", help="random slots, no shape's (see above)")
+    parser.add_argument("--scale", type=float, default=1.0, help="robots of another size (see above)")
     args = parser.parse_args()
     if args.turning and args.parked:
         parser.error("--turning and --parked: a leader that turns on the spot is neither")
     started = time.perf_counter()
     jobs = [
-        (seed, args.set, args.fault, args.turning, args.parked, args.given_slots)
+        (seed, args.set, args.fault, args.turning, args.parked, args.given_slots, args.scale)
         for seed in range(args.first_seed, args.first_seed + args.trials)
     ]
     results = run_trials(trial, jobs, args.jobs)

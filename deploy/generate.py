@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 from formation.agents.geometry import fastest_slot, slot_point
 from formation.agents.laws import FlGains, LLGains, OrientationGains, ParkGains, VssGains
+from formation.agents.progress import ProgressParams
 from formation.agents.safety import SafetyParams
 from formation.agents.supervisor import SupervisorParams
 from formation.protocol.body import Body
@@ -34,11 +35,14 @@ SHAPES = ("column", "line", "wedge", "grid", "circle")
 GIVEN_SLOTS = "slots"
 """The shape of a spec whose slots are given one by one (`FleetSpec.offsets`, `--slot R L`)."""
 START_MARGIN = 1.0
-"""Metres beyond 2(D + d) between any two start positions."""
+"""Metres beyond 2(D + d) between any two start positions, for the paper's robots (times `Body.scale`)."""
 BOX_ROOM = 2.0
 """Squares of side 2(D + d) + START_MARGIN per follower that a start box must hold at least."""
 START_PAD = 20.0
-"""Metres added on every side of a scenario's start and slot positions to make the box of random starts."""
+"""Metres added on every side of a scenario's start and slot positions to make the box of random starts, for the
+paper's robots (times `Body.scale`)."""
+APPROACH = 10.0
+"""A generated fleet's `supervisor.approach` for the paper's robots (times `Body.scale`; the loader's is inf)."""
 
 
 def slots(shape: str, followers: int, spacing: float) -> list[tuple[float, float]]:
@@ -121,8 +125,9 @@ class FleetSpec:
     name: str = ""
     assign: str = "nearest"
     """"nearest": starts matched to slots by least total squared distance; "random": as drawn."""
-    approach: float = 10.0
-    """Metres from its slot beyond which a follower approaches it castor first (docs/reactive.md)."""
+    approach: float | None = None
+    """Metres from its slot beyond which a follower approaches it castor first (docs/reactive.md); None: the
+    default for the body (APPROACH, 10 m for the paper's robots, in proportion to D + d)."""
     tolerance: float = 0.5
     """Metres from its slot within which a follower counts as converged."""
     lead_turn: float = 0.0
@@ -181,7 +186,7 @@ def start_poses(spec: FleetSpec, offsets: Sequence[tuple[float, float]]) -> list
     points = slot_points(offsets)
     xs, ys = [p[0] for p in points] + [0.0], [p[1] for p in points] + [0.0]
     cx, cy = (max(xs) + min(xs)) / 2.0, (max(ys) + min(ys)) / 2.0
-    gap = spec.body.unsafe_distance + START_MARGIN
+    gap = spec.body.unsafe_distance + START_MARGIN * spec.body.scale
     room = BOX_ROOM * len(offsets) * gap * gap
     if spec.scatter is None:
         width, height = max(xs) - min(xs) + 2 * spec.spacing, max(ys) - min(ys) + 2 * spec.spacing
@@ -223,9 +228,10 @@ def draw_points(
     return poses
 
 
-def start_box(scenario: Scenario, pad: float = START_PAD) -> tuple[float, float, float, float]:
+def start_box(scenario: Scenario, pad: float | None = None) -> tuple[float, float, float, float]:
     """The box of random starts for a scenario: its robots' start positions and its followers' slots at
-    t = 0 (offsets from the leader's start pose), with `pad` metres on every side."""
+    t = 0 (offsets from the leader's start pose), with `pad` metres on every side (START_PAD for its body)."""
+    pad = START_PAD * scenario.body.scale if pad is None else pad
     x, y, theta = scenario.leader.pose
     c, s = math.cos(theta), math.sin(theta)
     points = [(r.pose[0], r.pose[1]) for r in scenario.robots]
@@ -248,13 +254,13 @@ def random_starts(
     scenario: Scenario, seed: int, trial: int, box: tuple[float, float, float, float] | None = None
 ) -> dict[str, tuple[float, float, float]]:
     """Trial `trial`'s random start poses of the followers (the leader keeps its own): uniform in `box`
-    (default `start_box`), random headings, no two within 2(D + d) + START_MARGIN. The same (seed, trial)
+    (default `start_box`), random headings, no two within 2(D + d) + START_MARGIN (for its body). The same (seed, trial)
     always gives the same poses, on any machine and whichever process draws them."""
     import numpy as np
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, trial]))
     fixed = [(r.pose[0], r.pose[1]) for r in scenario.robots if r.role == "leader"]
-    gap = scenario.body.unsafe_distance + START_MARGIN
+    gap = scenario.body.unsafe_distance + START_MARGIN * scenario.body.scale
     poses = draw_points(rng, len(scenario.followers), box or start_box(scenario), fixed, gap)
     return {f.id: pose for f, pose in zip(scenario.followers, poses, strict=True)}
 
@@ -350,7 +356,9 @@ def scenario_toml(spec: FleetSpec) -> str:
     v_max = 2.0 * spec.lead_speed if spec.v_max is None else spec.v_max
     _turn_within_limits(spec, offsets, v_max)
     vss, orientation, ll, fl, park, body = VssGains(), OrientationGains(), LLGains(), FlGains(), ParkGains(), spec.body
-    sup, safety = SupervisorParams(), SafetyParams()
+    sup, safety, progress = SupervisorParams(), SafetyParams(), ProgressParams()
+    scale = body.scale  # the defaults' distances in proportion to the body, as the loader takes them
+    approach = APPROACH * scale if spec.approach is None else spec.approach
     name = spec.name or f"{spec.shape}{spec.robots}"
     lines = [
         f"# {spec.robots} robots {spec.description}, from random starts (seed {spec.seed}).",
@@ -371,15 +379,20 @@ def scenario_toml(spec: FleetSpec) -> str:
         'rules = "extended"',
         f"orientation_enter_deg = {math.degrees(sup.orientation_enter):g}",
         f"orientation_exit_deg = {math.degrees(sup.orientation_exit):g}",
-        f"release_margin = {sup.release_margin!r}",
+        f"release_margin = {sup.release_margin * scale!r}",
         f"lookahead = {sup.lookahead!r}",
         f"min_dwell = {sup.min_dwell!r}",
-        f"approach = {spec.approach!r}",
+        f"approach = {approach!r}",
         f"slot_tracking = {str(sup.slot_tracking).lower()}",
         "",
         "[safety]",
         f"enabled = {str(safety.enabled).lower()}",
-        f"margin = {safety.margin!r}",
+        f"margin = {safety.margin * scale!r}",
+        "",
+        "[progress]",
+        f"stuck_time = {progress.stuck_time!r}",
+        f"step = {progress.step * scale!r}",
+        f"release = {progress.release * scale!r}",
         "",
         "[limits]",
         f"v_max = {v_max!r}",
@@ -413,7 +426,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         f"gamma = {park.gamma!r}",
         f"k = {park.k!r}",
         f"h = {park.h!r}",
-        f"heading_within = {park.heading_within!r}",
+        f"heading_within = {park.heading_within * scale!r}",
         "",
         "[[robots]]",
         'id = "R"',

@@ -258,6 +258,7 @@ exit at the entry angle ("until aligned"): the supervisor of Section 4.2 alone."
 
 
 def _supervisor(t: Table, body: Body) -> SupervisorParams:
+    scale = body.scale  # the default distances are the paper's robots'; other bodies get them in proportion
     rules = t.string("rules", RULES[0], choices=RULES)
     if rules == "paper":
         for name in (*PAPER_RULES, "orientation_exit_deg", "approach", "slot_tracking"):
@@ -273,7 +274,7 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
     extended = {
         "lookahead": _SUPERVISOR.lookahead,
         "min_dwell": _SUPERVISOR.min_dwell,
-        "release_margin": _SUPERVISOR.release_margin,
+        "release_margin": _SUPERVISOR.release_margin * scale,
     }
     defaults = PAPER_RULES if rules == "paper" else extended
     params = SupervisorParams(
@@ -283,7 +284,7 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
         release_margin=t.number("release_margin", defaults["release_margin"], low=0.0),
         lookahead=t.number("lookahead", defaults["lookahead"], low=0.0),
         min_dwell=t.number("min_dwell", defaults["min_dwell"], low=0.0),
-        approach=t.number("approach", _SUPERVISOR.approach, low=0.0, strict_low=True, finite=False),
+        approach=t.number("approach", _SUPERVISOR.approach * scale, low=0.0, strict_low=True, finite=False),
         slot_tracking=t.boolean("slot_tracking", rules != "paper"),
     )
     t.finish()
@@ -319,7 +320,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         raise safety_t.fail("enabled", "cannot be set with supervisor.rules = 'paper' (which turns it off)")
     safety = SafetyParams(
         enabled=safety_t.boolean("enabled", not paper),
-        margin=safety_t.number("margin", _SAFETY.margin, low=0.0),
+        margin=safety_t.number("margin", _SAFETY.margin * body.scale, low=0.0),
     )
     safety_t.finish()
     progress_t = top.table("progress")
@@ -329,8 +330,8 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         stuck_time=progress_t.number(
             "stuck_time", math.inf if paper else _PROGRESS.stuck_time, low=0.0, strict_low=True, finite=False
         ),
-        step=progress_t.number("step", _PROGRESS.step, low=0.0, strict_low=True),
-        release=progress_t.number("release", _PROGRESS.release, low=0.0),
+        step=progress_t.number("step", _PROGRESS.step * body.scale, low=0.0, strict_low=True),
+        release=progress_t.number("release", _PROGRESS.release * body.scale, low=0.0),
     )
     progress_t.finish()
 
@@ -376,7 +377,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
             gamma=t.number("gamma", _PARK.gamma, low=0.0, strict_low=True),
             k=t.number("k", _PARK.k, low=0.0, strict_low=True),
             h=t.number("h", _PARK.h, low=0.0, strict_low=True),
-            heading_within=t.number("heading_within", _PARK.heading_within, low=0.0, finite=False),
+            heading_within=t.number("heading_within", _PARK.heading_within * body.scale, low=0.0, finite=False),
         ),
     )
     gains.finish()

@@ -19,6 +19,10 @@ if TYPE_CHECKING:  # numpy only for the annotations: the robot process never nee
     import numpy.typing as npt
 
 
+PAPER_SAFETY_RADIUS = 4.0
+"""D + d of the paper's robots (m): the size every default distance of the reactive layer was chosen for."""
+
+
 @dataclass(frozen=True, slots=True)
 class Body:
     """A disc of radius D about the control point, the clearance d and the l-l margin delta."""
@@ -41,6 +45,11 @@ class Body:
     def safety_radius(self) -> float:
         """D + d, the dashed circle of Fig. 3."""
         return self.D + self.d
+
+    @property
+    def scale(self) -> float:
+        """D + d against the paper's robots: the factor on the default margins, so small robots get small ones."""
+        return self.safety_radius / PAPER_SAFETY_RADIUS
 
     @property
     def clearance(self) -> float:

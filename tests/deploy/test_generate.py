@@ -144,7 +144,7 @@ def test_robots_with_no_chain_of_neighbours_in_range_to_the_leader_are_named() -
 
 
 def test_a_fleet_of_small_robots_is_written_to_its_own_scale_and_forms() -> None:
-    # Bodies of 0.15 m, slots 1.2 m apart, 0.2 m/s: the starts keep 2(D + d) + 1 m, the file its body and tolerance.
+    # Bodies of 0.15 m, slots 1.2 m apart, 0.2 m/s: the file keeps its body and tolerance.
     from formation.protocol.body import Body
 
     spec = FleetSpec("wedge", 5, 1.2, seed=1, v_max=0.5, omega_max=2.0, lead_speed=0.2, duration=200.0,
@@ -154,6 +154,63 @@ def test_a_fleet_of_small_robots_is_written_to_its_own_scale_and_forms() -> None
     assert (sc.body, sc.run.tolerance) == (Body(0.15, 0.1, 0.05), 0.05)
     doc = simulate(sc).summary()
     assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+
+
+SIXTEENTH = 1.0 / 16.0
+"""Bodies of D + d = 0.25 m: a sixteenth of the paper's."""
+
+
+def _scaled(spec: FleetSpec, f: float) -> FleetSpec:
+    """The same fleet f times the size: every length and speed times f, the rates unchanged."""
+    import dataclasses
+
+    from formation.protocol.body import Body
+
+    body = Body(spec.body.D * f, spec.body.d * f, spec.body.delta * f)
+    return dataclasses.replace(
+        spec, spacing=spec.spacing * f, lead_speed=spec.lead_speed * f, v_max=(spec.v_max or 5.0) * f,
+        range=spec.range * f, body=body, tolerance=spec.tolerance * f,
+    )  # fmt: skip
+
+
+def test_the_generator_writes_the_margins_in_proportion_to_the_body_and_the_same_starts_scaled() -> None:
+    spec = FleetSpec("grid", 9, 12.0, seed=4, v_max=5.0, range=60.0)
+    big = scenario_from_text(scenario_toml(spec), "generated", "big")
+    small = scenario_from_text(scenario_toml(_scaled(spec, SIXTEENTH)), "generated", "small")
+    assert small.body.scale == SIXTEENTH
+    pairs = [
+        (big.supervisor.release_margin, small.supervisor.release_margin),
+        (big.supervisor.approach, small.supervisor.approach),
+        (big.safety.margin, small.safety.margin),
+        (big.progress.step, small.progress.step),
+        (big.progress.release, small.progress.release),
+        (big.park.heading_within, small.park.heading_within),
+    ]
+    assert pairs[1][0] == 10.0 and pairs[2][0] == 0.3  # the paper's robots keep the figures they had
+    for large, little in pairs:
+        assert little == pytest.approx(large * SIXTEENTH, rel=1e-12)
+    # The start margin scales too, so the draws are the same: every start is the big fleet's, scaled.
+    for a, b in zip(big.robots, small.robots, strict=True):
+        assert b.pose[:2] == pytest.approx((a.pose[0] * SIXTEENTH, a.pose[1] * SIXTEENTH), abs=1e-4)  # 4 decimals
+        assert b.pose[2] == a.pose[2] and b.offset == pytest.approx((a.offset[0] * SIXTEENTH, a.offset[1] * SIXTEENTH))
+
+
+def test_a_small_fleet_forms_with_its_margins_in_proportion_and_not_with_the_paper_robots_ones() -> None:
+    # `bench/generated.py --turning --scale 0.0625` seed 10: two 0.19 m robots 0.75 m apart, the lead at 0.05 m/s
+    # turning at -0.067 rad/s. With the big robots' margins (1 m of progress, a 0.3 m safety margin...) F1 ends
+    # 1.0 m off its slot; in proportion to its body it forms.
+    from formation.protocol.body import Body
+
+    spec = FleetSpec("circle", 2, 0.7451358270953822, seed=10, v_max=0.09913039733756368, omega_max=1.96965540121851,
+                     lead_speed=0.050267280510750655, assign="random", body=Body(0.1875, 0.0625, 0.01875),
+                     tolerance=0.03125, lead_turn=-0.0668)  # fmt: skip
+    text = scenario_toml(spec)
+    doc = simulate(scenario_from_text(text, "generated", "small")).summary()
+    assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+    paper = ["supervisor.release_margin=0.5", "safety.margin=0.3", "progress.step=1", "progress.release=10",
+             "gains.park.heading_within=0.5", "supervisor.approach=10"]  # fmt: skip
+    unscaled = simulate(scenario_from_text(text, "generated", "small", paper)).summary()
+    assert unscaled["contacts"] == 0 and not unscaled["converged"]
 
 
 def test_the_printed_command_writes_the_same_scenario_to_the_last_digit(tmp_path: Path) -> None:

@@ -164,6 +164,31 @@ def test_omitted_sections_take_the_dataclass_defaults(tmp_path: Path) -> None:
     assert sc.supervisor == SupervisorParams(body=Body(D=3.0, d=1.0, delta=0.3))
 
 
+def test_the_default_margins_follow_the_body_and_given_ones_stay(tmp_path: Path) -> None:
+    import math
+
+    from formation.agents.laws import ParkGains
+    from formation.agents.progress import ProgressParams
+    from formation.agents.safety import SafetyParams
+    from formation.agents.supervisor import SupervisorParams
+
+    path = write_case(tmp_path, COLUMN)
+    big = load_scenario(path)
+    assert big.safety == SafetyParams() and big.progress == ProgressParams() and big.park == ParkGains()
+    small = load_scenario(path, ["body.D=0.15", "body.d=0.1", "body.delta=0.05"])  # D + d: a sixteenth
+    paper = SupervisorParams()
+    assert small.supervisor.release_margin == paper.release_margin / 16 and math.isinf(small.supervisor.approach)
+    assert small.safety.margin == SafetyParams().margin / 16
+    assert (small.progress.step, small.progress.release) == (1.0 / 16, 10.0 / 16)
+    assert small.park.heading_within == ParkGains().heading_within / 16
+    assert small.run.tolerance == big.run.tolerance  # the user's criterion, not a margin: never scaled
+    given = load_scenario(
+        path, ["body.D=0.15", "body.d=0.1", "safety.margin=0.3", "progress.step=2", "supervisor.approach=5"]
+    )
+    assert (given.safety.margin, given.progress.step, given.supervisor.approach) == (0.3, 2.0, 5.0)
+    assert given.supervisor.release_margin == paper.release_margin / 16
+
+
 def test_fault_tables_and_the_fault_flag_give_the_same_plan(tmp_path: Path) -> None:
     path = tmp_path / "faults.toml"
     path.write_text(

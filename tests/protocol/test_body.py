@@ -55,6 +55,7 @@ def test_unbounded_motors_change_nothing_and_stop_at_once() -> None:
 def test_the_distances_of_section_2_3() -> None:
     body = Body(D=3.0, d=1.0, delta=0.3)
     assert (body.contact_distance, body.unsafe_distance) == (6.0, 8.0)
+    assert body.scale == 1.0 and Body(0.15, 0.1, 0.05).scale == 0.0625  # D + d against the paper's 4 m
     assert body.clearance == pytest.approx(11.3)
     assert body.unsafe(8.0) and not body.unsafe(math.nextafter(8.0, 9.0))
     assert body.contact(math.nextafter(6.0, 0.0)) and not body.contact(6.0)

@@ -732,7 +732,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--engine", choices=ENGINES, default="python",
-        help="compiled: the world and the robots run the same core compiled by mypyc, built once into the cache",
+        help="compiled: the world and the robots run the same core compiled by mypyc, built once into the cache "
+        "(default: python, so that a run's timing does not depend on what the cache holds)",
     )  # fmt: skip
     run.set_defaults(handler=_cmd_run, interruptible=False)
 

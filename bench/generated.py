@@ -154,6 +154,8 @@ def main() -> int:
     parser.add_argument("--given-slots", action="store_true", help="random slots, no shape's (see above)")
     parser.add_argument("--scale", type=float, default=1.0, help="robots of another size (see above)")
     args = parser.parse_args()
+    if not (args.scale > 0.0 and math.isfinite(args.scale)):
+        parser.error(f"--scale: must be a positive number, got {args.scale:g}")
     if args.turning and args.parked:
         parser.error("--turning and --parked: a leader that turns on the spot is neither")
     started = time.perf_counter()

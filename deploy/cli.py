@@ -605,14 +605,17 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
     # By default the engine this process runs, or this version's cached build (the same numbers, faster); a
     # cluster's workers run their own install, interpreted.
-    cached = cached_build() if args.engine is None and not args.scheduler and engine() == "python" else None
-    chosen = args.engine or ("python" if args.scheduler else "compiled" if cached else engine())
+    running = engine()
+    cached = cached_build() if args.engine is None and not args.scheduler and running == "python" else None
+    chosen = args.engine or ("python" if args.scheduler else "compiled" if cached else running)
     if args.scheduler and chosen == "compiled":
         raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")
     if args.scheduler:
         executor = dask_executor(args.scheduler)
     else:
-        executor = local_executor(args.workers, cached or (build(quiet=False) if chosen == "compiled" else None))
+        # Spawned workers inherit this process's path: one running compiled already passes its build on.
+        wanted_build = chosen == "compiled" and running == "python"
+        executor = local_executor(args.workers, cached or (build(quiet=False) if wanted_build else None))
     started = time.perf_counter()  # after the build: wall_time is the sweep's own
     doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, chosen)
     doc["wall_time"] = time.perf_counter() - started

@@ -311,9 +311,9 @@ def cached_build(root: Path | None = None) -> Path | None:
     an earlier `--engine compiled`); never builds. None without mypyc too: a build can only be keyed with it."""
     try:
         target = (root or cache_root()) / build_key(_sources())
-    except CompileError:
-        return None
-    if not (target / DONE).exists():
+        if not (target / DONE).is_file():
+            return None
+    except (CompileError, OSError):  # no mypyc, or a cache this user cannot read: interpreted, as without one
         return None
     _mark_used(target)
     return target

@@ -37,7 +37,7 @@ GIVEN_SLOTS = "slots"
 START_MARGIN = 1.0
 """Metres beyond 2(D + d) between any two start positions, for the paper's robots (times `Body.scale`)."""
 BOX_ROOM = 2.0
-"""Squares of side 2(D + d) + START_MARGIN per follower that a start box must hold at least."""
+"""Squares of side 2(D + d) + START_MARGIN (times `Body.scale`) per follower that a start box must hold at least."""
 START_PAD = 20.0
 """Metres added on every side of a scenario's start and slot positions to make the box of random starts, for the
 paper's robots (times `Body.scale`)."""

@@ -215,6 +215,7 @@ def test_a_cached_build_is_found_only_when_complete_and_never_built(
     assert cached_build(tmp_path) == interrupted
     assert time.time() - (interrupted / DONE).stat().st_mtime < 60.0  # marked used, like build()
     assert not running_compiled()
+    assert cached_build(tmp_path / ("a" * 300)) is None  # a cache it cannot read (here: a name too long) is none
 
     def no_mypy() -> str:
         raise CompileError("no mypyc")

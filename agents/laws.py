@@ -74,6 +74,10 @@ class ParkGains:
     h: float = 4.0
     heading_within: float = 0.5
 
+    def scaled(self, factor: float) -> ParkGains:
+        """The same with its distance times `factor` (`Body.scale`: the law for robots of another size)."""
+        return ParkGains(self.gamma, self.k, self.h, self.heading_within * factor)
+
     def heading_weight(self, distance: float) -> float:
         """h within heading_within of the goal, 0 beyond: far out the robot drives to the point on a straight path."""
         return self.h if distance <= self.heading_within else 0.0

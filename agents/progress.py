@@ -24,6 +24,10 @@ class ProgressParams:
     release: float = 10.0
     """Metres a stuck robot must gain, from where it got stuck, to be no longer stuck."""
 
+    def scaled(self, factor: float) -> ProgressParams:
+        """The same with its distances times `factor` (`Body.scale`: the rule for robots of another size)."""
+        return ProgressParams(self.stuck_time, self.step * factor, self.release * factor)
+
 
 @dataclass(frozen=True, slots=True)
 class Progress:

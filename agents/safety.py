@@ -42,6 +42,10 @@ class SafetyParams:
     margin: float = 0.3
     """Metres above 2D that every pair keeps: the stop distance is 2D + margin."""
 
+    def scaled(self, factor: float) -> SafetyParams:
+        """The same with its distance times `factor` (`Body.scale`: the margin for robots of another size)."""
+        return SafetyParams(self.enabled, self.margin * factor)
+
 
 @dataclass(frozen=True, slots=True)
 class Guarded:

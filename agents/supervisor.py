@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from formation.agents.geometry import desired_slot, slot_velocity
 from formation.agents.laws import LeaderPoint, Pose, Vec2
@@ -34,6 +34,10 @@ class SupervisorParams:
     """On a lead turn, steer to the slot's own heading and track the VR pose that keeps the robot on its slot
     (`geometry.turning_reference`), and park at a slot that stands still (`laws.park`); False: the paper's VR
     tracking of the reference, which settles off the slot on a turn and short of it by a still reference."""
+
+    def scaled(self, factor: float) -> SupervisorParams:
+        """The same with its distances times `factor` (`Body.scale`: the thresholds for robots of another size)."""
+        return replace(self, release_margin=self.release_margin * factor, approach=self.approach * factor)
 
 
 _VR_TRACKING = ("vr", "orientation")

@@ -115,7 +115,7 @@ def trial(job: tuple[Any, ...]) -> dict[str, Any]:
     spec = FleetSpec(
         shape, robots, spacing, None, seed, v_max=v_max, omega_max=omega_max, lead_speed=0.0 if parked else lead,
         range=comm_range, duration=600.0, assign=assign, lead_turn=turn, offsets=offsets,
-        body=Body(3.0 * scale, 1.0 * scale, 0.3 * scale) if scale != 1.0 else Body(), tolerance=0.5 * scale,
+        body=Body(3.0 * scale, 1.0 * scale, 0.3 * scale), tolerance=0.5 * scale,
     )  # fmt: skip
     try:
         scenario = scenario_from_text(scenario_toml(spec), f"generated#{seed}", shape, overrides, controller, faults)

@@ -355,9 +355,10 @@ def scenario_toml(spec: FleetSpec) -> str:
         raise ScenarioError("--assign", "assign", f"must be 'nearest' or 'random', got {spec.assign!r}")
     v_max = 2.0 * spec.lead_speed if spec.v_max is None else spec.v_max
     _turn_within_limits(spec, offsets, v_max)
-    vss, orientation, ll, fl, park, body = VssGains(), OrientationGains(), LLGains(), FlGains(), ParkGains(), spec.body
-    sup, safety, progress = SupervisorParams(), SafetyParams(), ProgressParams()
-    scale = body.scale  # the defaults' distances in proportion to the body, as the loader takes them
+    body, scale = spec.body, spec.body.scale  # the defaults' distances in proportion to the body, as the loader's
+    vss, orientation, ll, fl, park = VssGains(), OrientationGains(), LLGains(), FlGains(), ParkGains().scaled(scale)
+    sup, safety = SupervisorParams().scaled(scale), SafetyParams().scaled(scale)
+    progress = ProgressParams().scaled(scale)
     approach = APPROACH * scale if spec.approach is None else spec.approach
     name = spec.name or f"{spec.shape}{spec.robots}"
     lines = [
@@ -379,7 +380,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         'rules = "extended"',
         f"orientation_enter_deg = {math.degrees(sup.orientation_enter):g}",
         f"orientation_exit_deg = {math.degrees(sup.orientation_exit):g}",
-        f"release_margin = {sup.release_margin * scale!r}",
+        f"release_margin = {sup.release_margin!r}",
         f"lookahead = {sup.lookahead!r}",
         f"min_dwell = {sup.min_dwell!r}",
         f"approach = {approach!r}",
@@ -387,12 +388,12 @@ def scenario_toml(spec: FleetSpec) -> str:
         "",
         "[safety]",
         f"enabled = {str(safety.enabled).lower()}",
-        f"margin = {safety.margin * scale!r}",
+        f"margin = {safety.margin!r}",
         "",
         "[progress]",
         f"stuck_time = {progress.stuck_time!r}",
-        f"step = {progress.step * scale!r}",
-        f"release = {progress.release * scale!r}",
+        f"step = {progress.step!r}",
+        f"release = {progress.release!r}",
         "",
         "[limits]",
         f"v_max = {v_max!r}",
@@ -426,7 +427,7 @@ def scenario_toml(spec: FleetSpec) -> str:
         f"gamma = {park.gamma!r}",
         f"k = {park.k!r}",
         f"h = {park.h!r}",
-        f"heading_within = {park.heading_within * scale!r}",
+        f"heading_within = {park.heading_within!r}",
         "",
         "[[robots]]",
         'id = "R"',

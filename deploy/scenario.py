@@ -258,7 +258,7 @@ exit at the entry angle ("until aligned"): the supervisor of Section 4.2 alone."
 
 
 def _supervisor(t: Table, body: Body) -> SupervisorParams:
-    scale = body.scale  # the default distances are the paper's robots'; other bodies get them in proportion
+    own = _SUPERVISOR.scaled(body.scale)  # the defaults' distances are the paper's robots', in proportion
     rules = t.string("rules", RULES[0], choices=RULES)
     if rules == "paper":
         for name in (*PAPER_RULES, "orientation_exit_deg", "approach", "slot_tracking"):
@@ -272,9 +272,9 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
     if exit_ > enter:
         raise t.fail("orientation_exit_deg", f"must be <= orientation_enter_deg ({enter:g}), got {exit_:g}")
     extended = {
-        "lookahead": _SUPERVISOR.lookahead,
-        "min_dwell": _SUPERVISOR.min_dwell,
-        "release_margin": _SUPERVISOR.release_margin * scale,
+        "lookahead": own.lookahead,
+        "min_dwell": own.min_dwell,
+        "release_margin": own.release_margin,
     }
     defaults = PAPER_RULES if rules == "paper" else extended
     params = SupervisorParams(
@@ -284,7 +284,7 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
         release_margin=t.number("release_margin", defaults["release_margin"], low=0.0),
         lookahead=t.number("lookahead", defaults["lookahead"], low=0.0),
         min_dwell=t.number("min_dwell", defaults["min_dwell"], low=0.0),
-        approach=t.number("approach", _SUPERVISOR.approach * scale, low=0.0, strict_low=True, finite=False),
+        approach=t.number("approach", own.approach, low=0.0, strict_low=True, finite=False),
         slot_tracking=t.boolean("slot_tracking", rules != "paper"),
     )
     t.finish()
@@ -320,18 +320,19 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         raise safety_t.fail("enabled", "cannot be set with supervisor.rules = 'paper' (which turns it off)")
     safety = SafetyParams(
         enabled=safety_t.boolean("enabled", not paper),
-        margin=safety_t.number("margin", _SAFETY.margin * body.scale, low=0.0),
+        margin=safety_t.number("margin", _SAFETY.scaled(body.scale).margin, low=0.0),
     )
     safety_t.finish()
     progress_t = top.table("progress")
     if paper and progress_t.has("stuck_time"):
         raise progress_t.fail("stuck_time", "cannot be set with supervisor.rules = 'paper' (which turns it off)")
+    own_progress = _PROGRESS.scaled(body.scale)
     progress = ProgressParams(
         stuck_time=progress_t.number(
-            "stuck_time", math.inf if paper else _PROGRESS.stuck_time, low=0.0, strict_low=True, finite=False
+            "stuck_time", math.inf if paper else own_progress.stuck_time, low=0.0, strict_low=True, finite=False
         ),
-        step=progress_t.number("step", _PROGRESS.step * body.scale, low=0.0, strict_low=True),
-        release=progress_t.number("release", _PROGRESS.release * body.scale, low=0.0),
+        step=progress_t.number("step", own_progress.step, low=0.0, strict_low=True),
+        release=progress_t.number("release", own_progress.release, low=0.0),
     )
     progress_t.finish()
 
@@ -377,7 +378,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
             gamma=t.number("gamma", _PARK.gamma, low=0.0, strict_low=True),
             k=t.number("k", _PARK.k, low=0.0, strict_low=True),
             h=t.number("h", _PARK.h, low=0.0, strict_low=True),
-            heading_within=t.number("heading_within", _PARK.heading_within * body.scale, low=0.0, finite=False),
+            heading_within=t.number("heading_within", _PARK.scaled(body.scale).heading_within, low=0.0, finite=False),
         ),
     )
     gains.finish()

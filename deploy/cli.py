@@ -129,23 +129,17 @@ def _on_engine(wanted: str | None, who: str, argv: Sequence[str]) -> None:
     interpreted if not: the two give the same numbers, so only the speed depends on the cache."""
     import os
 
-    from formation.deploy.compiled import build, cached_build, child_command, require_engine, running_compiled
+    from formation.deploy.compiled import build_for, child_command, require_engine
 
     switched = SWITCHED in os.environ
-    target = None
-    if wanted is None and not switched:
-        if running_compiled():
-            return
-        target = cached_build()
-        if target is None:
-            return
-    elif wanted == "compiled" and not switched and not running_compiled():
-        target = build(quiet=False)
+    target = None if switched else build_for(wanted)
     if target is not None:
         command = [*child_command(target, environment=True), *argv]
         sys.stdout.flush()
         sys.stderr.flush()
         os.execve(command[0], command, {**os.environ, SWITCHED: "1"})  # same pid: signals, exit code
+    if wanted is None and not switched:
+        return  # the default: compiled already, or interpreted with no build cached
     hint = "its build did not load compiled" if wanted != "python" else "PYTHONPATH holds a compiled build"
     require_engine(wanted or "compiled", who, hint)
     os.environ.pop(SWITCHED, None)  # done: nothing this process starts inherits it
@@ -589,7 +583,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from formation.deploy.compiled import build, cached_build, engine
+    from formation.deploy.compiled import build_for, engine
     from formation.deploy.scenario import load_scenario
     from formation.deploy.sweep import dask_executor, heatmap, local_executor, parse_axis, sweep
     from formation.world.faults import refuse_process_faults
@@ -603,19 +597,16 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise ScenarioError("--workers", "N", f"must be at least 1, got {args.workers}")
     path = _scenario_path(args)
     refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
-    # By default the engine this process runs, or this version's cached build (the same numbers, faster); a
-    # cluster's workers run their own install, interpreted.
-    running = engine()
-    cached = cached_build() if args.engine is None and not args.scheduler and running == "python" else None
-    chosen = args.engine or ("python" if args.scheduler else "compiled" if cached else running)
-    if args.scheduler and chosen == "compiled":
-        raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")
-    if args.scheduler:
-        executor = dask_executor(args.scheduler)
+    if args.scheduler:  # a cluster's workers run their own install, interpreted
+        if args.engine == "compiled":
+            raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")
+        chosen, executor = "python", dask_executor(args.scheduler)
     else:
+        # By default the engine this process runs, or this version's cached build (the same numbers, faster).
         # Spawned workers inherit this process's path: one running compiled already passes its build on.
-        wanted_build = chosen == "compiled" and running == "python"
-        executor = local_executor(args.workers, cached or (build(quiet=False) if wanted_build else None))
+        workers_build = build_for(args.engine)
+        chosen = args.engine or ("compiled" if workers_build is not None else engine())
+        executor = local_executor(args.workers, workers_build)
     started = time.perf_counter()  # after the build: wall_time is the sweep's own
     doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, chosen)
     doc["wall_time"] = time.perf_counter() - started

@@ -319,21 +319,25 @@ def cached_build(root: Path | None = None) -> Path | None:
     return target
 
 
-def running_compiled() -> bool:
-    """Whether this process would import the agent step from a compiled build, without importing it."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("formation.agents.agent")
-    return spec is not None and not str(spec.origin).endswith(".py")
+def build_for(wanted: str | None) -> Path | None:
+    """The build a command given `wanted` (None: no --engine) starts from, or None to run as this process does:
+    asked for the compiled engine while interpreted, this version's build (built now if the cache lacks it); asked
+    for none while interpreted, the cached build if there is one."""
+    if wanted == "python" or engine() == "compiled":
+        return None
+    return build(quiet=False) if wanted == "compiled" else cached_build()
 
 
 def engine() -> str:
-    """Which engine this process is running: "compiled" when the agent step was imported from a mypyc build
-    (whose use it then marks, as `build` does: a process started from PYTHONPATH never calls `build`)."""
-    module = importlib.import_module("formation.agents.agent")
-    if str(module.__file__).endswith(".py"):
+    """Which engine this process is running: "compiled" when the agent step comes from a mypyc build (whose use it
+    then marks, as `build` does: a process started from PYTHONPATH never calls `build`). It asks the import system
+    and imports nothing, so a command can tell before its imports whether to restart on a build."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("formation.agents.agent")  # the imported module's own spec, once imported
+    if spec is None or str(spec.origin).endswith(".py"):
         return "python"
-    _mark_used(Path(str(module.__file__)).parents[2])
+    _mark_used(Path(str(spec.origin)).parents[2])
     return "compiled"
 
 

@@ -23,12 +23,12 @@ from formation.deploy.compiled import (
     CompileError,
     _sources,
     build,
+    build_for,
     build_key,
     cached_build,
     engine,
     native_inits,
     prune_unused,
-    running_compiled,
 )
 from formation.deploy.scenario import bundled
 from formation.deploy.sweep import Job, trial
@@ -214,7 +214,9 @@ def test_a_cached_build_is_found_only_when_complete_and_never_built(
     os.utime(interrupted / DONE, (long_ago, long_ago))
     assert cached_build(tmp_path) == interrupted
     assert time.time() - (interrupted / DONE).stat().st_mtime < 60.0  # marked used, like build()
-    assert not running_compiled()
+    assert engine() == "python"  # this process runs interpreted: nothing imported from a build
+    monkeypatch.setattr("formation.deploy.compiled.cache_root", lambda: tmp_path)
+    assert build_for(None) == interrupted and build_for("python") is None  # no --engine: the cached build
     assert cached_build(tmp_path / ("a" * 300)) is None  # a cache it cannot read (here: a name too long) is none
 
     def no_mypy() -> str:

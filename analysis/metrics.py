@@ -284,8 +284,9 @@ def stuck_at_end(params: MetricParams, times: FloatArray, error: FloatArray, fol
 
 
 def controller_label(scenario: Scenario) -> str:
+    """The followers' law family: one name, "mixed", or "none" for a leader alone."""
     kinds = sorted({r.controller for r in scenario.followers})
-    return kinds[0] if len(kinds) == 1 else "mixed"
+    return kinds[0] if len(kinds) == 1 else ("mixed" if kinds else "none")
 
 
 def summary_document(

@@ -36,11 +36,14 @@ def _jsonable(value: Any) -> Any:
 
 def format_summary(doc: dict[str, Any]) -> str:
     """The human summary table printed by simulate, run and analyze."""
+    pair = doc["min_separation_pair"]
+    separation = (
+        f"{doc['min_separation']:.3f} m ({'-'.join(pair)} at t = {doc['min_separation_time']:.2f} s)" if pair else "-"
+    )
     lines = [
         f"scenario {doc['scenario']}  controller {doc['controller']}  {doc['duration']:g} s simulated "
         f"in {doc['ticks']} ticks of {doc['dt']:g} s, {doc['wall_time']:.2f} s wall",
-        f"min separation {doc['min_separation']:.3f} m ({'-'.join(doc['min_separation_pair'])} at "
-        f"t = {doc['min_separation_time']:.2f} s)  contacts {doc['contacts']}  unsafe {doc['unsafe_time']:.2f} s  "
+        f"min separation {separation}  contacts {doc['contacts']}  unsafe {doc['unsafe_time']:.2f} s  "
         f"converged {'yes' if doc['converged'] else 'NO'}",
         "",
         f"{'robot':<8}{'status':<10}{'final err':>11}{'settled':>10}{'switches':>10}{'saturated':>11}  modes used",

@@ -596,6 +596,8 @@ def _slots_within_limits(robots: Sequence[RobotSpec], limits: Limits, source: st
     """A follower must be able to keep up with its slot (`fastest_slot`)."""
     leader = next(r for r in robots if r.role == "leader")
     followers = [r for r in robots if r.role == "follower"]
+    if not followers:  # a leader alone has no slot to keep up with
+        return
     k, speed = fastest_slot([r.offset for r in followers], leader.velocity)
     if speed > limits.v_max:
         turn = leader.velocity[1]

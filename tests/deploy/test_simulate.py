@@ -15,7 +15,7 @@ from formation.agents.geometry import sat
 from formation.agents.laws import sliding_surface
 from formation.analysis.log import read_run
 from formation.analysis.metrics import MODE_CODE, slot_errors
-from formation.deploy.cli import _simulate_to_log, build_parser
+from formation.deploy.cli import _simulate_to_log, build_parser, format_summary
 from formation.deploy.generate import FleetSpec, scenario_toml
 from formation.deploy.scenario import Scenario, bundled, scenario_from_text
 from formation.deploy.simulate import SimResult, simulate
@@ -339,6 +339,15 @@ def test_a_reversing_lead_is_followed_forwards_into_the_slots() -> None:
     moved = ("robots.R.velocity=[-2.5, 0.0]", "robots.F1.pose=[130, 10, 0]", "robots.F2.pose=[150, 15, 0]")
     doc = simulate(scenario("column", *moved)).summary()
     assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+
+
+def test_a_leader_alone_runs_and_its_summary_says_there_is_no_pair() -> None:
+    text = bundled("column").read_text()
+    alone = text[: text.index('id = "F1"')].rsplit("[[robots]]", 1)[0]  # the file up to its first follower
+    doc = simulate(scenario_from_text(alone, "alone.toml", "alone", ("run.duration=5",))).summary()
+    assert list(doc["robots"]) == ["R"] and doc["converged"] and doc["contacts"] == 0
+    assert doc["controller"] == "none" and doc["min_separation_pair"] == []
+    assert "min separation -  contacts 0" in format_summary(doc)
 
 
 def test_slow_turning_followers_far_from_their_slots_do_not_crawl_behind_the_formation() -> None:

@@ -18,13 +18,17 @@ import math
 import multiprocessing
 import sys
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from formation.analysis.progress import Progress
-from formation.protocol.errors import ScenarioError
-from formation.world.faults import CHANNEL, KINDS, P
+from formation.protocol.errors import FormationError, ScenarioError
+from formation.protocol.stop import STOP
+from formation.protocol.tables import Table
+from formation.world.faults import CHANNEL, KINDS, P, fault_table, parse_fault
 
 Z95 = 1.959963984540054
 """The normal quantile of a two-sided 95 % interval."""
@@ -129,25 +133,39 @@ def _worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+class WorkerLost(FormationError, RuntimeError):
+    """A local sweep worker died (killed, or out of memory) before its trials were done."""
+
+
 def local_executor(workers: int = 2, build: Path | None = None) -> Executor:
-    """Trials in this machine's processes (spawned: zenoh-free, fork-free), results in job order.
+    """Trials in this machine's processes (spawned: zenoh-free, fork-free), results in job order. A worker that
+    dies ends the sweep with `WorkerLost` rather than leaving it waiting for trials that will never come.
 
     With `build` (a compiled build, deploy/compiled.py) the workers start with it first on their import path."""
 
     def run(fn: Callable[[Job], tuple[bool, bool, float]], jobs: list[Job]) -> Iterable[tuple[bool, bool, float]]:
-        context = multiprocessing.get_context("spawn")
-        # A spawned worker takes its import path from this process's sys.path when it starts, and a spawn
-        # pool starts all its workers at construction: the build is on the path for exactly that moment. (A
-        # worker the pool restarted later would run the installed modules; the engine check in `trial` says so.)
-        if build is not None:
-            sys.path.insert(0, str(build))
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker)
+        finished = False
         try:
-            pool = context.Pool(workers, initializer=_worker)
-        finally:
+            # A spawned worker takes its import path from this process's sys.path when it starts, and the pool
+            # starts its workers as `map` submits the first jobs: the build is on the path for exactly that moment.
             if build is not None:
-                sys.path.remove(str(build))
-        with pool:
-            yield from pool.imap(fn, jobs, chunksize=max(1, len(jobs) // (workers * 16)))
+                sys.path.insert(0, str(build))
+            try:
+                results = pool.map(fn, jobs, chunksize=max(1, len(jobs) // (workers * 16)))
+            finally:
+                if build is not None:
+                    sys.path.remove(str(build))
+            yield from results
+            finished = True
+        except BrokenProcessPool:
+            STOP.check()  # the workers died of the signal that stops this sweep too (a whole process group's)
+            raise WorkerLost("a sweep worker died before its trials were done (killed, or out of memory)") from None
+        finally:
+            if not finished:  # interrupted, failed or abandoned: the trials in flight are not waited for
+                for process in list((pool._processes or {}).values()):  # public from Python 3.14: terminate_workers()
+                    process.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
 
     return run
 
@@ -180,8 +198,15 @@ def sweep(
     engine: str = "python",
 ) -> dict[str, Any]:
     """Rates per grid point (one point, the scenario itself, without axes)."""
+    from formation.deploy.scenario import scenario_from_text
+
     text = Path(path).read_text(encoding="utf-8")
     points = list(itertools.product(*(a.values for a in axes)))
+    ids = scenario_from_text(text, path, Path(path).stem, overrides).ids
+    for point in points:  # a value its fault refuses (loss.p=2) is bad input, found here rather than in a worker
+        for spec in _faults(axes, point):
+            kind = spec.split()[0]
+            parse_fault(Table("--vary", kind, fault_table(spec, "--vary")), ids)
     jobs = [
         Job(text, path, tuple(overrides), tuple(_faults(axes, p)), seed, k, engine)
         for p in points

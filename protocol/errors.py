@@ -28,6 +28,10 @@ class ScenarioError(InputError):
         self.problem = problem
         super().__init__(f"{source}: {key}: {problem}")
 
+    def __reduce__(self) -> tuple[type[ScenarioError], tuple[str, str, str]]:
+        # Pickled by its three parts (not its one message): a sweep worker's error then reaches the sweep intact.
+        return type(self), (self.source, self.key, self.problem)
+
 
 class ControlError(FormationError, ValueError):
     """A control law was asked for something it cannot do (for example FL VR tracking with l = 0)."""

@@ -1,9 +1,14 @@
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+import signal
+import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -12,7 +17,7 @@ from formation.deploy.scenario import bundled
 from formation.deploy.sweep import dask_executor, local_executor, parse_axis, sweep, wilson
 from formation.protocol.errors import ScenarioError
 from formation.protocol.transport import free_port
-from tests.conftest import Cli, Fleet, scenario
+from tests.conftest import CLI, Cli, Fleet, scenario
 
 SHORT = ("run.duration=15",)
 
@@ -107,3 +112,72 @@ def test_the_command_prints_rates_with_intervals_and_a_document_that_is_the_libr
     doc = json.loads(cli(*args, "--json").stdout)
     assert doc.pop("wall_time") > 0
     assert doc == sweep(str(bundled("column")), [], 2, SHORT, seed=3, executor=local_executor(1))
+
+
+def test_a_grid_value_its_fault_refuses_is_bad_input_before_any_trial() -> None:
+    with pytest.raises(ScenarioError, match=r"--vary: loss.p: must be <= 1, got 2"):
+        sweep(str(bundled("column")), [parse_axis("loss.p=0,2")], 1, SHORT, executor=local_executor(1))
+
+
+def _workers(pid: int) -> list[int]:
+    """The live pool workers among the children of `pid` (the resource tracker is not one)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_bytes().rsplit(b")", 1)[1].split()
+            argv = Path(f"/proc/{entry}/cmdline").read_bytes()
+        except (OSError, ValueError):
+            continue
+        if int(stat[1]) == pid and stat[0] != b"Z" and b"spawn_main" in argv:
+            found.append(int(entry))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()[0] != b"Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.process
+@pytest.mark.parametrize(
+    ("target", "code", "says"),
+    [
+        ("a worker", 1, "a sweep worker died"),
+        ("the sweep", 130, "interrupted"),
+        ("the process group", 130, "interrupted"),
+    ],
+)
+def test_a_killed_worker_or_a_signal_ends_the_sweep_at_once_and_no_worker_outlives_it(
+    target: str, code: int, says: str
+) -> None:
+    # A pool used to wait for ever for the trials of a dead worker, and to hang when a group's SIGTERM killed both.
+    args = ("sweep", "column", "--trials", "40", "--engine", "python")
+    proc = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, "the sweep's two workers did not start"
+            time.sleep(0.1)
+            workers = _workers(proc.pid)
+        time.sleep(1.0)  # into their first trials
+        if target == "a worker":
+            os.kill(workers[0], signal.SIGKILL)
+        elif target == "the sweep":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == code and says in err and "Traceback" not in err, err
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers):
+            assert time.monotonic() < deadline, "a worker outlived the sweep"
+            time.sleep(0.1)
+    finally:
+        for pid in [proc.pid, *workers]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        proc.communicate(timeout=30)

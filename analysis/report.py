@@ -18,6 +18,7 @@ from formation.analysis.metrics import (
     AXES,
     MetricParams,
     Trajectory,
+    controller_label,
     entries,
     following_rows,
     pair_blocks,
@@ -240,5 +241,7 @@ def compare(a: str | Path, b: str | Path, window: tuple[float, float] | None = N
                     "mean_error_ratio": err_a / err_b if err_b else float("inf"),
                 }
             )
-    labels = [f"{Path(p).name} ({runs[i][0].followers[0].controller})" for i, p in enumerate((a, b))]
+    if not rows:
+        raise IncompleteLogError(f"{a} and {b} have no follower in common: there is nothing to compare")
+    labels = [f"{Path(p).name} ({controller_label(runs[i][0])})" for i, p in enumerate((a, b))]
     return {"logs": labels, "window": list(window) if window else None, "rows": rows}

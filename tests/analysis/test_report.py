@@ -247,6 +247,18 @@ def test_compare_prints_the_robustness_table(tmp_path: Path) -> None:
     assert "amp A/B" in table and "F1    dx" in table
 
 
+def test_logs_without_a_follower_in_common_are_one_line_from_compare(tmp_path: Path) -> None:
+    text = bundled("column").read_text()
+    alone = tmp_path / "alone.toml"
+    alone.write_text(text[: text.index('id = "F1"')].rsplit("[[robots]]", 1)[0])  # the leader alone
+    log = tmp_path / "alone.mcap"
+    done = cli("simulate", str(alone), "--set", "run.duration=2", "--out", str(log))
+    assert done.returncode == 0, done.stderr
+    assert analyze(log)["controller"] == "none"
+    done = cli("compare", str(log), str(log))
+    assert done.returncode == 2 and "no follower in common" in done.stderr and "Traceback" not in done.stderr
+
+
 def test_plot_writes_every_figure(logs: dict[str, object], tmp_path: Path) -> None:
     done = cli("plot", str(logs["run"]), str(logs["sim"]), "--out", str(tmp_path), "--gif", "--until", "10")
     assert done.returncode == 0, done.stderr

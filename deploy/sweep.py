@@ -165,7 +165,9 @@ def local_executor(workers: int = 2, build: Path | None = None) -> Executor:
             if not finished:  # interrupted, failed or abandoned: the trials in flight are not waited for
                 for process in list((pool._processes or {}).values()):  # public from Python 3.14: terminate_workers()
                     process.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
+            # Not cancel_futures: the pool then fails the futures of the killed workers itself (cancelling them first
+            # races with that, and its thread prints an InvalidStateError).
+            pool.shutdown(wait=True)
 
     return run
 

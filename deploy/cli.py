@@ -305,8 +305,19 @@ def _cmd_world(args: argparse.Namespace) -> int:
         tuple(args.await_service or ()),
         args.start_timeout,
         args.command_timeout,
+        tuple(_held_fault(spec, scenario.ids) for spec in args.hold_fault or ()),
     )
     return run_world(scenario.world_config(), options)
+
+
+def _held_fault(spec: str, ids: Sequence[str]) -> Any:
+    from formation.protocol.tables import Table
+    from formation.world.faults import fault_table, parse_fault
+
+    fault = parse_fault(Table("--hold-fault", "", fault_table(spec, "--hold-fault")), ids)
+    if not fault.holds_lockstep:
+        raise ScenarioError("--hold-fault", fault.kind, "is not a process fault a lockstep world waits for")
+    return fault
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
@@ -858,6 +869,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--command-timeout", type=float, default=2.0, help="seconds without a command before a robot is failed"
     )
     world.add_argument("--engine", choices=ENGINES, help="refuse to start unless running this engine")
+    world.add_argument(
+        "--hold-fault",
+        action="append",
+        metavar="'KIND key=value ...'",
+        help="lockstep: hold at this process fault's tick until the launcher's fault event says it is done",
+    )
     world.set_defaults(handler=_cmd_world, interruptible=False)
 
     rec = command("record", "record every sample of the fleet to MCAP", "edits", "controller", "faults", "zenoh")

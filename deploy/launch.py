@@ -126,10 +126,21 @@ class Launch:
         self._spawn_recorder(self.out)
         channel = [spec for spec, f in zip(self.fault_specs, self._fault_plan(), strict=True) if f.is_channel]
         world = ["world", "--clock", self.clock, *self._client, "--await", "recorder", *self._engine]
+        held = self.held_faults
+        if held:  # the world waits for the launcher's view of the bus, and at each fault's tick for the fault
+            world += ["--await", "launcher", *(a for f in held for a in ("--hold-fault", f.describe()))]
         self._spawn("world", [*world, *self._scenario_args(controller=False, faults=channel)])
         for rid in self.scenario.ids:
             self._spawn_agent(rid)
         return self.endpoint
+
+    @property
+    def held_faults(self) -> tuple[Fault, ...]:
+        """Lockstep: the process faults the world holds for at their due ticks, so that each lands on the same tick
+        in every run; in realtime the wall clock does not wait, and a fault lands when the launcher sees its time."""
+        if self.clock != "lockstep":
+            return ()
+        return tuple(f for f in self.scenario.process_faults if f.holds_lockstep)
 
     def _fault_plan(self) -> tuple[Fault, ...]:
         """The faults given by --fault: the last ones of the scenario's plan."""
@@ -188,7 +199,7 @@ class Launch:
                     return True
             if monitor is not None:
                 t = monitor.t
-                while pending and pending[0].at <= t:
+                while pending and self._due(pending[0], monitor):
                     fault = pending.pop(0)
                     self._inject(fault, monitor)
                     if fault.kind in ("freeze", "link-down"):
@@ -210,6 +221,13 @@ class Launch:
                             self._signal(fault.robot, signal.SIGCONT)
                             monitor.event("fault", fault.robot, f"freeze over: SIGCONT after {fault.hold:g} s")
             time.sleep(poll)
+
+    def _due(self, fault: Fault, monitor: Monitor) -> bool:
+        """A held fault is due once the world has finished the tick before its own (the world waits there for it);
+        any other once the ground truth reaches its time."""
+        if fault in self.held_faults:
+            return monitor.tick + 1 >= fault.due_tick(self.scenario.run.dt)
+        return fault.at <= monitor.t
 
     def _signal(self, name: str, sig: signal.Signals) -> None:
         p = self.children.get(name)
@@ -239,7 +257,11 @@ class Launch:
             self._signal(target, signal.SIGSTOP)
         elif fault.kind == "link-down" and self.netns is not None:
             self.netns.set_link(target, up=False)
-        monitor.event("fault", target if fault.kind not in ("world-loss", "recorder-loss") else "", fault.describe())
+        # A held fault is at its own tick's time; another when the launcher saw it due.
+        at = fault.due_tick(self.scenario.run.dt) * self.scenario.run.dt if fault in self.held_faults else None
+        monitor.event(
+            "fault", target if fault.kind not in ("world-loss", "recorder-loss") else "", fault.describe(), at
+        )
 
     def stop(self) -> None:
         """Stop every child, robots and world first and the recorder last; nothing is left running.
@@ -290,14 +312,17 @@ class Monitor(threading.Thread):
         self.options, self.scenario, self.show = options, scenario, show
         self.latest: bytes | None = None
         self.t = -1.0
+        self.tick = -1
+        """The newest tick of ground truth seen (-1: none yet)."""
         self.reference = ""
         self.stopping = threading.Event()
-        self.outbox: list[tuple[str, str, str]] = []
+        self.outbox: list[tuple[str, str, str, float | None]] = []
         self.error = ""
         """Why the monitor could not watch the bus ("" while it can): faults would go uninjected."""
 
-    def event(self, kind: str, robot: str, detail: str) -> None:
-        self.outbox.append((kind, robot, detail))
+    def event(self, kind: str, robot: str, detail: str, t: float | None = None) -> None:
+        """Put an event of the launcher's on the bus, at time t (None: the newest ground truth's)."""
+        self.outbox.append((kind, robot, detail, t))
 
     def run(self) -> None:
 
@@ -314,10 +339,12 @@ class Monitor(threading.Thread):
 
         with open_session(options.config()) as session:
             sub = session.declare_subscriber(keys.truth, keep)
+            # Declared after the subscriber: a world that waits for it then sends no truth this monitor misses.
+            token = session.liveliness().declare_token(keys.service("launcher"))
             while not self.stopping.wait(0.02):
                 while self.outbox:
-                    kind, robot, detail = self.outbox.pop(0)
-                    e = Event(kind, max(self.t, 0.0), robot, detail)
+                    kind, robot, detail, at = self.outbox.pop(0)
+                    e = Event(kind, max(self.t, 0.0) if at is None else at, robot, detail)
                     session.put(keys.event(kind, robot), encode_event(e), attachment=encode_stamp(e.t), **BLOCKING)
                 if self.latest is None:
                     continue
@@ -325,7 +352,7 @@ class Monitor(threading.Thread):
                     truth = decode_truth(self.latest)
                 except ValueError:
                     continue
-                self.t = truth.t
+                self.t, self.tick = truth.t, truth.tick
                 alive = [rid for rid, live in zip(truth.ids, truth.live, strict=True) if live]
                 order = [priorities[rid] for rid in truth.ids]
                 self.reference = truth.ids[reference_of(truth.live, order)] if alive else ""
@@ -334,6 +361,7 @@ class Monitor(threading.Thread):
                     line = f"t = {truth.t:7.2f} / {total:g} s  alive {len(alive)}/{len(truth.ids)}  {modes}"
                     sys.stderr.write("\r" + line[:160].ljust(80))
                     sys.stderr.flush()
+            token.undeclare()
             sub.undeclare()
         if self.show:
             sys.stderr.write("\n")

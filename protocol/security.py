@@ -111,10 +111,10 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
     - robot ID: put on robot/ID/** and event/*/ID; subscribe to world/ID/** only; its liveliness token
       alive/ID; answers queries on info/ID. It may learn which keys others subscribe to (no data), which a
       declared publisher needs in order to send at all.
-    - world: put on world/** and event/**; subscribe to robot/** and to the recorder's progress; presence of
-      everyone.
+    - world: put on world/** and event/**; subscribe to robot/**, to the recorder's progress and to the
+      launcher's fault events (a lockstep world holds for them); presence of everyone.
     - recorder: subscribe to everything, put nothing but its presence and its progress.
-    - launcher: reads the ground truth, puts its fault events (event/**).
+    - launcher: reads the ground truth, puts its fault events (event/**), and its presence.
     """
     keys = FleetKeys(fleet)
     p = keys.prefix
@@ -156,8 +156,8 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
         ["world"],
         [
             _rule("world_put", "ingress", data, [f"{p}/world/**", f"{p}/event/**"]),
-            _rule("world_subscribe", "ingress", declare, [f"{p}/robot/**", keys.recorded]),
-            _rule("world_receive", "egress", data, [f"{p}/robot/**", keys.recorded]),
+            _rule("world_subscribe", "ingress", declare, [f"{p}/robot/**", keys.recorded, f"{p}/event/fault/**"]),
+            _rule("world_receive", "egress", data, [f"{p}/robot/**", keys.recorded, f"{p}/event/fault/**"]),
             _rule("world_token", "ingress", ["liveliness_token"], [keys.service("world")]),
             _rule("world_info", "ingress", ["declare_queryable", "reply"], [keys.info("world")]),
             _rule("world_ask", "ingress", ["query"], [f"{p}/info/**"]),
@@ -184,6 +184,7 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
             _rule("launcher_subscribe", "ingress", declare, [keys.truth]),
             _rule("launcher_receive", "egress", data, [keys.truth]),
             _rule("launcher_put", "ingress", data, [f"{p}/event/**"]),
+            _rule("launcher_token", "ingress", ["liveliness_token"], [keys.service("launcher")]),
             *common("launcher"),
         ],
     )

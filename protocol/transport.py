@@ -30,7 +30,7 @@ from formation.protocol.wire import encode_map
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
-SERVICES = ("recorder",)
+SERVICES = ("recorder", "launcher")
 """Processes other than robots and the world that a process may wait for (`--await`)."""
 BLOCKING: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK, "express": False}
 """How every process publishes what it must not lose (commands, poses, observations, truth, events): never

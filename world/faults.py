@@ -53,6 +53,17 @@ class Fault:
     def active(self, t: float) -> bool:
         return self.at <= t < self.until
 
+    def due_tick(self, dt: float) -> int:
+        """The first tick at or after `at`, and not before tick 1 (a fault acts on a fleet that has started): where a
+        lockstep world holds until the launcher has carried the fault out."""
+        return max(1, math.ceil(self.at / dt - 1e-9))
+
+    @property
+    def holds_lockstep(self) -> bool:
+        """A process fault that a lockstep world waits for at its due tick, so that it lands on that tick in every
+        run: all but a world-loss, which stops the world itself."""
+        return not self.is_channel and self.kind != "world-loss"
+
     def on_link(self, sender: str, receiver: str) -> bool:
         """Whether this fault affects what `receiver` hears from `sender`."""
         if self.link is not None and {sender, receiver} != set(self.link):

@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from formation.protocol.errors import DecodeError, Interrupted
+from formation.protocol.errors import DecodeError, Interrupted, TransportError
 from formation.protocol.keys import FleetKeys
 from formation.protocol.messages import Broadcast, Command, Event, Truth
 from formation.protocol.stop import STOP
@@ -42,6 +42,7 @@ from formation.protocol.transport import (
 from formation.protocol.wire import (
     decode_broadcast,
     decode_command,
+    decode_event,
     decode_stamp,
     encode_event,
     encode_map,
@@ -49,6 +50,7 @@ from formation.protocol.wire import (
     encode_stamp,
     encode_truth,
 )
+from formation.world.faults import Fault
 from formation.world.model import LinkStats, Pacer, WorldConfig, begin_tick, finish_tick
 
 COMMAND_HOLD = 0.1
@@ -72,6 +74,10 @@ TIMING_EVERY = 100
 """Ticks per `world/timing` sample: the world's own measure of each robot's observation -> command latency."""
 LATE_WINDOW = 8
 """Ticks after its own during which a late command is still timed and matched to the robot-tick it missed."""
+FAULT_PATIENCE = 30.0
+"""Seconds a lockstep world holds at a process fault's tick for the launcher to say it has carried it out."""
+KILLING = ("crash", "leader-loss", "restart")
+"""Process faults that kill a robot's process: the world fails the robot on the fault's own tick."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +89,9 @@ class WorldOptions:
     await_services: tuple[str, ...] = ()
     start_timeout: float = 30.0
     command_timeout: float = 2.0
+    faults: tuple[Fault, ...] = ()
+    """Lockstep: the process faults of the plan, each held for at its due tick until the launcher's fault event
+    says it is done, so that it lands on the same tick in every run (`await_faults`)."""
 
 
 class World:
@@ -112,6 +121,8 @@ class World:
         self.pacer: Pacer | None = None
         self.timing: list[tuple[int, str, float]] = []
         self.late_timing: list[tuple[int, str, float]] = []
+        self.held_faults: list[tuple[int, str, Fault]] = []
+        """Lockstep: (due tick, description, fault) of the process faults still to come, in tick order."""
         self.obs_pubs = {rid: session.declare_publisher(keys.obs(rid), **BLOCKING) for rid in self.ids}
         self.truth_pub = session.declare_publisher(keys.truth, **BLOCKING)
 
@@ -141,6 +152,40 @@ class World:
         # Failed robots still get observations: a robot that answers in time again rejoins.
         for pub, payload in outgoing:
             pub.put(payload, attachment=stamp)
+
+    def hold_for(self, faults: tuple[Fault, ...]) -> None:
+        """Lockstep: wait at each of these process faults' due ticks for the launcher (`await_faults`)."""
+        dt = self.params.dt
+        self.held_faults = sorted(((f.due_tick(dt), f.describe(), f) for f in faults if f.holds_lockstep), key=_first)
+
+    def faults_due(self) -> bool:
+        """Whether a held process fault is due at this tick (its observations not yet out)."""
+        return bool(self.held_faults) and self.held_faults[0][0] <= self.tick
+
+    def await_faults(self, told: Any) -> None:
+        """Hold this tick until the launcher's fault events (from `told`) say it has carried out every fault due now.
+        A robot whose process it killed is failed at once, on this very tick, not when its liveliness goes."""
+        due = {spec: f for k, spec, f in self.held_faults if k <= self.tick}
+        self.held_faults = [held for held in self.held_faults if held[0] > self.tick]
+        deadline = time.monotonic() + FAULT_PATIENCE
+        while due:
+            sample = told.try_recv()
+            if sample is None:
+                if time.monotonic() > deadline:
+                    raise TransportError(
+                        f"world: held at tick {self.tick} for {FAULT_PATIENCE:g} s: the launcher never said it "
+                        f"carried out {', '.join(repr(spec) for spec in due)}"
+                    )
+                time.sleep(0.001)
+                continue
+            try:
+                e = decode_event(sample.payload.to_bytes())
+            except DecodeError:
+                self.stats.invalid += 1
+                continue
+            fault = due.pop(e.detail, None) if e.kind == "fault" else None
+            if fault is not None and fault.kind in KILLING and e.robot in self.priorities:
+                self.fail(e.robot, f"its process was killed ({fault.kind}, the fault plan)")
 
     def fail(self, rid: str, why: str) -> None:
         """A robot is failed: it stops (v = 0) and stays in the world as an obstacle."""
@@ -425,6 +470,10 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
         if options.clock == "realtime":
             world.pacer = Pacer(config.params.dt, math.inf)
         watcher = _Watcher(session, keys, world.pacer, config.params.dt)
+        told = None
+        if options.faults and options.clock == "lockstep":
+            world.hold_for(options.faults)
+            told = session.declare_subscriber(keys.event("fault") + "/**", zenoh.handlers.FifoChannel(256))
         try:
             wanted = {keys.alive(rid) for rid in ids} | {keys.service(s) for s in options.await_services}
             await_tokens(session, wanted, options.start_timeout, "world")
@@ -432,7 +481,7 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
             world.put(keys.roster, encode_map("roster", {"processes": roster}))
             watcher.start()
             with STOP.interruptible():
-                _loop(world, inbox, watcher, config.ticks, options.clock, "recorder" in options.await_services)
+                _loop(world, inbox, watcher, config.ticks, options.clock, "recorder" in options.await_services, told)
             world.publish_timing()
             world.put(keys.stats, encode_map("stats", world.stats.as_map()))
             world.publish_event(Event("end", world.state.time(config.params.dt), "", f"{world.stats.ticks} ticks"))
@@ -445,12 +494,16 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
             pass
         finally:
             watcher.close()
+            if told is not None:
+                told.undeclare()
             token.undeclare()
             info.undeclare()
     return 0
 
 
-def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, recorded: bool) -> None:
+def _loop(
+    world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, recorded: bool, told: Any = None
+) -> None:
     started = world.run_started = world.last_check = time.perf_counter()
     lockstep = clock == "lockstep"
     pacer = world.pacer
@@ -471,14 +524,25 @@ def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, r
             world.accept(key, sample.payload.to_bytes())
         # Lockstep also waits for the recorder, when there is one, to be there and to keep up: its loss is bounded.
         if lockstep and world.ready() and (not recorded or watcher.recorder_ready(world.tick)):
-            _advance(world, ticks, False)
+            _advance(world, ticks, False, told=told)
     world.stats.wall_time = time.perf_counter() - started
     world.stats.overruns = pacer.overruns if pacer is not None else 0
 
 
-def _advance(world: World, ticks: int, late: bool, deadline: float | None = None) -> None:
+def _advance(world: World, ticks: int, late: bool, deadline: float | None = None, told: Any = None) -> None:
     truth, events = world.end_tick()
     world.started_late = late
+    said = False
+    if told is not None and world.faults_due() and world.tick < ticks:
+        # The launcher injects a fault once it sees the tick before it: that truth goes out first.
+        world.publish_truth(truth, events)
+        said = True
+        world.await_faults(told)
     if world.tick < ticks:
         world.begin_tick(deadline)
-    world.publish_truth(truth, events)
+    if not said:
+        world.publish_truth(truth, events)
+
+
+def _first(held: tuple[int, str, Fault]) -> int:
+    return held[0]

@@ -67,12 +67,26 @@ def test_f1_crashes_at_50_s_and_f2_keeps_clear_and_finishes_in_its_slot(fleet: F
     assert doc["contacts"] == 0 and doc["converged"]
     (failed,) = events(log, "robot_failed")
     (fault,) = events(log, "fault")
-    # The launcher fires at the first ground truth it sees past t = 50 (its view may trail the world's).
-    # In lockstep the world cannot move on without the dead robot's command: it fails F1 at the tick after
-    # F1's last command, whatever the machine's load.
+    # In lockstep the world holds at t = 50's tick until the launcher says it has killed F1, and fails F1 on that
+    # very tick: F1 answered every tick before it and none after, whatever the machine's load.
     last_command = max(tick for tick, robot in read_run(log).answered if robot == "F1")
-    dt = doc["dt"]
-    assert failed[1] == "F1" and 50.0 <= fault[2] <= failed[2] <= (last_command + 1) * dt + 1e-9
+    assert failed[1] == "F1" and fault[2] == failed[2] == pytest.approx(50.0)
+    assert last_command == round(50.0 / doc["dt"]) - 1
+
+
+@pytest.mark.process
+def test_a_lockstep_run_with_process_faults_is_the_same_tick_for_tick_every_time(fleet: Fleet, tmp_path: Path) -> None:
+    faults = ("--fault", "crash robot=F1 at=4", "--fault", "leader-loss at=7.005")
+    runs = []
+    for k in range(2):
+        (tmp_path / str(k)).mkdir()
+        doc, log, _ = run(fleet, tmp_path / str(k), COLUMN, "--set", "run.duration=12", *faults)
+        truths = read_run(log).truths
+        assert len(truths) == 1200 and doc["contacts"] == 0
+        runs.append(([(g.tick, g.poses, g.commands, g.modes, g.live) for g in truths], events(log, "robot_failed")))
+    assert runs[0] == runs[1]
+    # Each on the first tick at or after its time (7.005 s: tick 701), the reference's loss on R, the robot it was.
+    assert runs[0][1] == [("robot_failed", "F1", pytest.approx(4.0)), ("robot_failed", "R", pytest.approx(7.01))]
 
 
 @pytest.mark.process

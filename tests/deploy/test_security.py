@@ -77,11 +77,12 @@ def truth_payloads(path: Path) -> list[bytes]:
         return [m.data for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith("/world/truth")]
 
 
-def test_a_secure_lockstep_run_is_the_local_run_byte_for_byte(
+def test_a_secure_lockstep_run_with_a_crash_is_the_local_run_byte_for_byte(
     fleet: Fleet, cli: Cli, certs: Path, tmp_path: Path
 ) -> None:
     secure_log, local_log = tmp_path / "secure.mcap", tmp_path / "local.mcap"
-    common = ["--set", "run.duration=5", "--json", "--quiet", "--fleet", fleet.name]
+    # The crash lands on its own tick in both: the router's rules let the world hear the launcher's fault event.
+    common = ["--set", "run.duration=5", "--fault", "crash robot=F1 at=2", "--json", "--quiet", "--fleet", fleet.name]
     secure = fleet.cli("run", COLUMN, "--profile", "secure", "--certs", str(certs), "--out", str(secure_log), *common)
     out, err = secure.communicate(timeout=300)
     assert secure.returncode == 0, err

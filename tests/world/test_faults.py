@@ -131,3 +131,14 @@ def test_an_in_process_run_refuses_process_faults() -> None:
     with pytest.raises(ScenarioError, match="crash is a process fault"):
         refuse_process_faults((Fault("loss", p=0.1), crash), "simulate")
     refuse_process_faults((Fault("loss", p=0.1),), "simulate")
+
+
+def test_a_process_fault_is_due_on_the_first_tick_at_or_after_its_time_and_never_before_tick_1() -> None:
+    cases = [(5.0, 0.01, 500), (7.005, 0.01, 701), (0.3, 0.1, 3), (0.7, 0.1, 7), (0.0, 0.05, 1), (0.049, 0.05, 1)]
+    for at, dt, tick in cases:
+        fault = Fault("crash", at=at, robot="F1")
+        assert fault.due_tick(dt) == tick, (at, dt)
+        assert tick * dt >= at - 1e-12 and (tick == 1 or (tick - 1) * dt < at)
+    held = {kind: Fault(kind, robot="F1").holds_lockstep for kind in ("crash", "freeze", "restart", "leader-loss")}
+    assert all(held.values())
+    assert not Fault("world-loss").holds_lockstep and not Fault("loss", p=0.1).holds_lockstep

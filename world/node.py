@@ -180,6 +180,9 @@ class World:
                 continue
             try:
                 e = decode_event(sample.payload.to_bytes())
+                if str(sample.key_expr) != self.keys.event(e.kind, e.robot):
+                    # A robot may put events on its own key only: one naming another robot is not the launcher's.
+                    raise DecodeError(f"a {e.kind} event of {e.robot!r} on {sample.key_expr}")
             except DecodeError:
                 self.stats.invalid += 1
                 continue

@@ -7,9 +7,11 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from formation.analysis.log import LogWriter, read_run
+from formation.protocol.errors import TransportError
 from formation.protocol.keys import FleetKeys
 from formation.protocol.messages import Command
 from formation.protocol.transport import ZenohOptions
@@ -121,3 +123,47 @@ def test_the_lockstep_world_stays_within_the_recorder_lag_and_gives_a_new_record
             token.undeclare()
         finally:
             watcher.close()
+
+
+def _through_tick(world: World, tick: int) -> None:
+    """Run the lockstep world, every robot answering, until `tick` is the current one (its observations not out)."""
+    while world.tick < tick:
+        world.begin_tick()
+        for rid in world.ids:
+            world.accept(world.keys.cmd(rid), _command(rid, world.tick))
+        world.end_tick()
+
+
+def test_a_lockstep_world_holds_at_a_process_fault_until_the_launcher_says_it_is_done(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from formation.protocol.messages import Event
+    from formation.protocol.wire import encode_event
+    from formation.world.faults import Fault
+
+    crashes = (Fault("crash", at=0.02, robot="F1"), Fault("crash", at=0.02, robot="F2"))
+    with _column_world("worldnodetest5", "lockstep") as world:
+        keys = world.keys
+        told = world.session.declare_subscriber(keys.event("fault") + "/**", zenoh.handlers.FifoChannel(16))
+        world.hold_for((*crashes, Fault("world-loss", at=0.01)))  # a world loss stops the world: not held for
+        _through_tick(world, 1)
+        assert not world.faults_due()
+        _through_tick(world, 2)
+        assert world.faults_due()
+
+        def said(key_robot: str, fault: Fault) -> None:
+            e = Event("fault", 0.02, fault.robot, fault.describe())
+            world.session.put(keys.event("fault", key_robot), encode_event(e))
+
+        said("F1", crashes[1])  # F1 speaking for F2 (a robot may put on its own event keys): not the launcher
+        said("F1", crashes[0])
+        said("F2", crashes[1])
+        world.await_faults(told)
+        assert world.lost == {"F1", "F2"} and world.stats.invalid == 1 and not world.faults_due()
+
+        monkeypatch.setattr("formation.world.node.FAULT_PATIENCE", 0.2)
+        world.hold_for((Fault("freeze", at=0.05, robot="R", hold=1.0),))
+        _through_tick(world, 5)
+        with pytest.raises(TransportError, match=r"the launcher never said it carried out 'freeze at=0\.05"):
+            world.await_faults(told)
+        told.undeclare()

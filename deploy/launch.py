@@ -140,7 +140,9 @@ class Launch:
         in every run; in realtime the wall clock does not wait, and a fault lands when the launcher sees its time."""
         if self.clock != "lockstep":
             return ()
-        return tuple(f for f in self.scenario.process_faults if f.holds_lockstep)
+        run = self.scenario.run
+        # One due at the last tick or later would come after the world's end (which it never holds for).
+        return tuple(f for f in self.scenario.process_faults if f.holds_lockstep and f.due_tick(run.dt) < run.ticks)
 
     def _fault_plan(self) -> tuple[Fault, ...]:
         """The faults given by --fault: the last ones of the scenario's plan."""
@@ -199,8 +201,10 @@ class Launch:
                     return True
             if monitor is not None:
                 t = monitor.t
-                while pending and self._due(pending[0], monitor):
-                    fault = pending.pop(0)
+                # Every pending fault is looked at: one not yet due (a world-loss at the next tick's time) must not
+                # keep back a held one behind it, which the world is waiting for.
+                for fault in [f for f in pending if self._due(f, monitor)]:
+                    pending.remove(fault)
                     self._inject(fault, monitor)
                     if fault.kind in ("freeze", "link-down"):
                         resume.append((fault.at + fault.hold, fault))
@@ -352,10 +356,11 @@ class Monitor(threading.Thread):
                     truth = decode_truth(self.latest)
                 except ValueError:
                     continue
-                self.t, self.tick = truth.t, truth.tick
                 alive = [rid for rid, live in zip(truth.ids, truth.live, strict=True) if live]
                 order = [priorities[rid] for rid in truth.ids]
                 self.reference = truth.ids[reference_of(truth.live, order)] if alive else ""
+                # The tick last: a fault the launcher fires for this tick then sees this tick's reference.
+                self.t, self.tick = truth.t, truth.tick
                 if self.show:
                     modes = " ".join(f"{rid}:{m}" for rid, m in zip(truth.ids, truth.modes, strict=True))
                     line = f"t = {truth.t:7.2f} / {total:g} s  alive {len(alive)}/{len(truth.ids)}  {modes}"

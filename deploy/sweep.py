@@ -28,7 +28,7 @@ from formation.analysis.progress import Progress
 from formation.protocol.errors import FormationError, ScenarioError
 from formation.protocol.stop import STOP
 from formation.protocol.tables import Table
-from formation.world.faults import CHANNEL, KINDS, P, fault_table, parse_fault
+from formation.world.faults import CHANNEL, KINDS, P, fault_table, number_text, parse_fault
 
 Z95 = 1.959963984540054
 """The normal quantile of a two-sided 95 % interval."""
@@ -71,7 +71,7 @@ def _faults(axes: Sequence[Axis], point: tuple[float, ...]) -> list[str]:
         # A fault whose only key is a probability, at 0, changes nothing; leaving it out keeps the baseline exact.
         if [key.name for key in KINDS[kind].keys] == [P.name] and all(value == 0.0 for _, value in items):
             continue
-        out.append(" ".join([kind, *(f"{key}={value:g}" for key, value in items)]))
+        out.append(" ".join([kind, *(f"{key}={number_text(value)}" for key, value in items)]))
     return out
 
 
@@ -133,13 +133,18 @@ def _worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _trials(fn: Callable[[Job], tuple[bool, bool, float]], jobs: list[Job]) -> list[tuple[bool, bool, float]]:
+    """One worker call: a chunk of trials."""
+    return [fn(job) for job in jobs]
+
+
 class WorkerLost(FormationError, RuntimeError):
     """A local sweep worker died (killed, or out of memory) before its trials were done."""
 
 
 def local_executor(workers: int = 2, build: Path | None = None) -> Executor:
-    """Trials in this machine's processes (spawned: zenoh-free, fork-free), results in job order. A worker that
-    dies ends the sweep with `WorkerLost` rather than leaving it waiting for trials that will never come.
+    """Trials in this machine's processes (spawned: zenoh-free, fork-free), in chunks, results in job order. A
+    worker that dies ends the sweep with `WorkerLost` rather than leaving it waiting for trials that never come.
 
     With `build` (a compiled build, deploy/compiled.py) the workers start with it first on their import path."""
 
@@ -148,19 +153,25 @@ def local_executor(workers: int = 2, build: Path | None = None) -> Executor:
         finished = False
         try:
             # A spawned worker takes its import path from this process's sys.path when it starts, and the pool
-            # starts its workers as `map` submits the first jobs: the build is on the path for exactly that moment.
+            # starts its workers as the first chunks are submitted: the build is on the path for exactly that moment.
             if build is not None:
                 sys.path.insert(0, str(build))
+            size = max(1, len(jobs) // (workers * 16))
             try:
-                results = pool.map(fn, jobs, chunksize=max(1, len(jobs) // (workers * 16)))
+                # Submitted here, not by `map`, whose iterator cancels what is left when the sweep stops early: that
+                # races with the pool failing the futures of the killed workers, and its thread prints a traceback.
+                chunks = [pool.submit(_trials, fn, jobs[i : i + size]) for i in range(0, len(jobs), size)]
             finally:
                 if build is not None:
                     sys.path.remove(str(build))
-            yield from results
+            for chunk in chunks:
+                yield from chunk.result()
             finished = True
-        except BrokenProcessPool:
+        except BrokenProcessPool as exc:
             STOP.check()  # the workers died of the signal that stops this sweep too (a whole process group's)
-            raise WorkerLost("a sweep worker died before its trials were done (killed, or out of memory)") from None
+            raise WorkerLost(
+                f"a sweep worker died before its trials were done (killed, or out of memory): {exc}"
+            ) from exc
         finally:
             if not finished:  # interrupted, failed or abandoned: the trials in flight are not waited for
                 for process in list((pool._processes or {}).values()):  # public from Python 3.14: terminate_workers()

@@ -81,9 +81,9 @@ class Fault:
     def describe(self) -> str:
         """The fault in the --fault syntax (what the log's fault events say)."""
         kind = KINDS[self.kind]
-        words = [self.kind, f"at={self.at:g}"]
+        words = [self.kind, f"at={number_text(self.at)}"]
         if not math.isinf(self.until):
-            words.append(f"until={self.until:g}")
+            words.append(f"until={number_text(self.until)}")
         if self.robot:
             words.append(f"robot={self.robot}")
         if self.link:
@@ -162,12 +162,15 @@ def _groups(t: Table, name: str, ids: Collection[str]) -> tuple[tuple[str, ...],
     return tuple(tuple(g) for g in raw)
 
 
-def _number(value: float) -> str:
-    return f"{value:g}"
+def number_text(value: float) -> str:
+    """A number as a fault's text gives it: short (`5`, `0.1`), and exact, so that the text reads back as the same
+    fault (a lockstep world and its launcher must agree on a fault's tick to the last digit)."""
+    short = f"{value:g}"
+    return short if float(short) == value else repr(value)
 
 
-P = FaultKey("p", "p", _probability, _number)
-FOR_ROBOT = FaultKey("for", "hold", _seconds(None, positive=True), _number)
+P = FaultKey("p", "p", _probability, number_text)
+FOR_ROBOT = FaultKey("for", "hold", _seconds(None, positive=True), number_text)
 
 KINDS: dict[str, FaultKind] = {
     kind.name: kind
@@ -177,8 +180,8 @@ KINDS: dict[str, FaultKind] = {
             "latency",
             CHANNEL,
             (
-                FaultKey("delay", "delay", _seconds(0.0), _number, required=False, default=0.0),
-                FaultKey("jitter", "jitter", _seconds(0.0), _number, required=False, default=0.0),
+                FaultKey("delay", "delay", _seconds(0.0), number_text, required=False, default=0.0),
+                FaultKey("jitter", "jitter", _seconds(0.0), number_text, required=False, default=0.0),
             ),
             summary="broadcasts arrive delay s later, uniformly +- jitter",
         ),
@@ -187,7 +190,7 @@ KINDS: dict[str, FaultKind] = {
             "reorder", CHANNEL, (P,), summary=f"a broadcast is held back 1-{REORDER_MAX_TICKS} ticks with probability p"
         ),
         FaultKind(
-            "range", CHANNEL, (FaultKey("range", "range", _metres, _number),), summary="the communication range (m)"
+            "range", CHANNEL, (FaultKey("range", "range", _metres, number_text),), summary="the communication range (m)"
         ),
         FaultKind(
             "partition",
@@ -198,7 +201,7 @@ KINDS: dict[str, FaultKind] = {
         FaultKind(
             "noise",
             CHANNEL,
-            (FaultKey("sigma", "sigma", _sigma, lambda s: ",".join(f"{v:g}" for v in s), numeric=False),),
+            (FaultKey("sigma", "sigma", _sigma, lambda s: ",".join(number_text(v) for v in s), numeric=False),),
             summary="a burst of Gaussian sensing noise [sx, sy, sth] on own poses and on what is heard",
         ),
         FaultKind("crash", PROCESS, needs_robot=True, summary="SIGKILL of the robot's process"),
@@ -215,7 +218,7 @@ KINDS: dict[str, FaultKind] = {
         FaultKind(
             "world-loss",
             PROCESS,
-            (FaultKey("for", "hold", _seconds(0.0), _number, required=False, default=0.0),),
+            (FaultKey("for", "hold", _seconds(0.0), number_text, required=False, default=0.0),),
             summary="SIGKILL of the world; with for, SIGSTOP and SIGCONT after for wall seconds (an outage)",
         ),
         FaultKind("recorder-loss", PROCESS, summary="SIGKILL of the recorder, restarted on a new segment"),

@@ -167,17 +167,23 @@ class World:
         A robot whose process it killed is failed at once, on this very tick, not when its liveliness goes."""
         due = {spec: f for k, spec, f in self.held_faults if k <= self.tick}
         self.held_faults = [held for held in self.held_faults if held[0] > self.tick]
-        deadline = time.monotonic() + FAULT_PATIENCE
+        deadline = last = time.monotonic()
+        deadline += FAULT_PATIENCE
         while due:
+            now = time.monotonic()
+            if now - last > STALL:
+                deadline += now - last  # the world itself was stopped (a world-loss outage): not the launcher
+            last = now
             sample = told.try_recv()
             if sample is None:
-                if time.monotonic() > deadline:
+                if now > deadline and (sample := told.try_recv()) is None:
                     raise TransportError(
                         f"world: held at tick {self.tick} for {FAULT_PATIENCE:g} s: the launcher never said it "
                         f"carried out {', '.join(repr(spec) for spec in due)}"
                     )
-                time.sleep(0.001)
-                continue
+                if sample is None:
+                    time.sleep(0.001)
+                    continue
             try:
                 e = decode_event(sample.payload.to_bytes())
                 if str(sample.key_expr) != self.keys.event(e.kind, e.robot):
@@ -476,7 +482,9 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
         told = None
         if options.faults and options.clock == "lockstep":
             world.hold_for(options.faults)
-            told = session.declare_subscriber(keys.event("fault") + "/**", zenoh.handlers.FifoChannel(256))
+            # A ring, read only while holding: events nobody waits for (a thaw, a robot's own) never fill it, which
+            # would block the session's receiving thread.
+            told = session.declare_subscriber(keys.event("fault") + "/**", zenoh.handlers.RingChannel(256))
         try:
             wanted = {keys.alive(rid) for rid in ids} | {keys.service(s) for s in options.await_services}
             await_tokens(session, wanted, options.start_timeout, "world")

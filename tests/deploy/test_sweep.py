@@ -163,7 +163,7 @@ def test_a_killed_worker_or_a_signal_ends_the_sweep_at_once_and_no_worker_outliv
             assert proc.poll() is None and time.monotonic() < deadline, "the sweep's two workers did not start"
             time.sleep(0.1)
             workers = _workers(proc.pid)
-        time.sleep(1.0)  # into their first trials
+        time.sleep(4.0)  # well into their trials, some of them done
         if target == "a worker":
             os.kill(workers[0], signal.SIGKILL)
         elif target == "the sweep":

@@ -142,3 +142,12 @@ def test_a_process_fault_is_due_on_the_first_tick_at_or_after_its_time_and_never
     held = {kind: Fault(kind, robot="F1").holds_lockstep for kind in ("crash", "freeze", "restart", "leader-loss")}
     assert all(held.values())
     assert not Fault("world-loss").holds_lockstep and not Fault("loss", p=0.1).holds_lockstep
+
+
+def test_a_fault_s_text_reads_back_as_the_same_fault_to_the_last_digit() -> None:
+    # The launcher gives the world its held faults as text: both must find the same tick (100.0004 s is tick 10001).
+    for at in (5.0, 0.1, 100.0004, 0.1 + 0.2, 1e-7, 12345678.9):
+        fault = Fault("crash", at=at, until=at + 1.0 / 3.0, robot="A")
+        back = parse_plan([fault_table(fault.describe())], "test", IDS)[0]
+        assert back == fault and back.due_tick(0.01) == fault.due_tick(0.01), fault.describe()
+    assert Fault("crash", at=5.0, robot="A").describe() == "crash at=5 robot=A"

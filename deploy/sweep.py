@@ -213,6 +213,10 @@ def sweep(
     """Rates per grid point (one point, the scenario itself, without axes)."""
     from formation.deploy.scenario import scenario_from_text
 
+    labels = [a.label for a in axes]
+    for label in labels:
+        if labels.count(label) > 1:  # the second would silently replace the first in every grid point's fault
+            raise ScenarioError("--vary", label, "is given twice: give one axis per key, with all its values")
     text = Path(path).read_text(encoding="utf-8")
     points = list(itertools.product(*(a.values for a in axes)))
     ids = scenario_from_text(text, path, Path(path).stem, overrides).ids

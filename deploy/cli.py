@@ -311,10 +311,9 @@ def _cmd_world(args: argparse.Namespace) -> int:
 
 
 def _held_fault(spec: str, ids: Sequence[str]) -> Any:
-    from formation.protocol.tables import Table
-    from formation.world.faults import fault_table, parse_fault
+    from formation.world.faults import parse_fault_text
 
-    fault = parse_fault(Table("--hold-fault", "", fault_table(spec, "--hold-fault")), ids)
+    fault = parse_fault_text(spec, "--hold-fault", ids)
     if not fault.holds_lockstep:
         raise ScenarioError("--hold-fault", fault.kind, "is not a process fault a lockstep world waits for")
     return fault
@@ -598,9 +597,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from formation.deploy.compiled import build_for, engine
-    from formation.deploy.scenario import load_scenario
     from formation.deploy.sweep import dask_executor, heatmap, local_executor, parse_axis, sweep
-    from formation.world.faults import refuse_process_faults
 
     axes = [parse_axis(v) for v in args.vary or ()]
     if len(axes) > 2:
@@ -610,7 +607,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ScenarioError("--workers", "N", f"must be at least 1, got {args.workers}")
     path = _scenario_path(args)
-    refuse_process_faults(load_scenario(path, args.set or ()).faults, "sweep")
     if args.scheduler:  # a cluster's workers run their own install, interpreted
         if args.engine == "compiled":
             raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")

@@ -27,8 +27,7 @@ from typing import Any
 from formation.analysis.progress import Progress
 from formation.protocol.errors import FormationError, ScenarioError
 from formation.protocol.stop import STOP
-from formation.protocol.tables import Table
-from formation.world.faults import CHANNEL, KINDS, P, fault_table, number_text, parse_fault
+from formation.world.faults import CHANNEL, KINDS, P, number_text, parse_fault_text, refuse_process_faults
 
 Z95 = 1.959963984540054
 """The normal quantile of a two-sided 95 % interval."""
@@ -210,25 +209,24 @@ def sweep(
     executor: Executor | None = None,
     engine: str = "python",
 ) -> dict[str, Any]:
-    """Rates per grid point (one point, the scenario itself, without axes)."""
-    from formation.deploy.scenario import scenario_from_text
+    """Rates per grid point (one point, the scenario itself, without axes). Bad input (the file, an override, a
+    process fault, an axis given twice, a value its fault refuses such as loss.p=2) is refused here, before any
+    trial, rather than in a worker."""
+    from formation.deploy.scenario import load_scenario
 
     labels = [a.label for a in axes]
     for label in labels:
         if labels.count(label) > 1:  # the second would silently replace the first in every grid point's fault
             raise ScenarioError("--vary", label, "is given twice: give one axis per key, with all its values")
+    scenario = load_scenario(path, overrides)
+    refuse_process_faults(scenario.faults, "sweep")
     text = Path(path).read_text(encoding="utf-8")
     points = list(itertools.product(*(a.values for a in axes)))
-    ids = scenario_from_text(text, path, Path(path).stem, overrides).ids
-    for point in points:  # a value its fault refuses (loss.p=2) is bad input, found here rather than in a worker
-        for spec in _faults(axes, point):
-            kind = spec.split()[0]
-            parse_fault(Table("--vary", kind, fault_table(spec, "--vary")), ids)
-    jobs = [
-        Job(text, path, tuple(overrides), tuple(_faults(axes, p)), seed, k, engine)
-        for p in points
-        for k in range(trials)
-    ]
+    plans = [tuple(_faults(axes, point)) for point in points]
+    for plan in plans:
+        for spec in plan:
+            parse_fault_text(spec, "--vary", scenario.ids)
+    jobs = [Job(text, path, tuple(overrides), plan, seed, k, engine) for plan in plans for k in range(trials)]
     progress = Progress("sweep", len(jobs))
     results: list[tuple[bool, bool, float]] = []
     for result in (executor or local_executor())(trial, jobs):
@@ -236,14 +234,14 @@ def sweep(
         progress.advance()
     progress.done()
     rows = []
-    for n, point in enumerate(points):
+    for n, (point, plan) in enumerate(zip(points, plans, strict=True)):
         chunk = results[n * trials : (n + 1) * trials]
         free, conv = sum(c for c, _, _ in chunk), sum(v for _, v, _ in chunk)
         both = sum(c and v for c, v, _ in chunk)
         rows.append(
             {
                 **{a.label: v for a, v in zip(axes, point, strict=True)},
-                "faults": _faults(axes, point),
+                "faults": list(plan),
                 "contact_free": free / trials,
                 "contact_free_95": list(wilson(free, trials)),
                 "converged": conv / trials,

@@ -274,6 +274,12 @@ def parse_fault(t: Table, ids: Collection[str]) -> Fault:
     return Fault(kind.name, at, until, robot, link, **values)
 
 
+def parse_fault_text(spec: str, source: str, ids: Collection[str]) -> Fault:
+    """One fault in the --fault syntax, validated; its problems are named `source: KIND.KEY`."""
+    table = fault_table(spec, source)
+    return parse_fault(Table(source, table["kind"], table), ids)
+
+
 def parse_plan(raw: Any, source: str, ids: Collection[str], prefix: str = "faults") -> tuple[Fault, ...]:
     """The [[faults]] array of a scenario."""
     if not isinstance(raw, list):

@@ -114,12 +114,18 @@ def test_the_command_prints_rates_with_intervals_and_a_document_that_is_the_libr
     assert doc == sweep(str(bundled("column")), [], 2, SHORT, seed=3, executor=local_executor(1))
 
 
-def test_a_grid_value_its_fault_refuses_or_a_key_given_twice_is_bad_input_before_any_trial() -> None:
+def test_bad_input_is_refused_before_any_trial(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match=r"--vary: loss.p: must be <= 1, got 2"):
         sweep(str(bundled("column")), [parse_axis("loss.p=0,2")], 1, SHORT, executor=local_executor(1))
     twice = [parse_axis("loss.p=0.1"), parse_axis("loss.p=0.3")]
     with pytest.raises(ScenarioError, match=r"--vary: loss.p: is given twice"):
         sweep(str(bundled("column")), twice, 1, SHORT, executor=local_executor(1))
+    crash = tmp_path / "crash.toml"
+    crash.write_text(bundled("column").read_text() + '\n[[faults]]\nkind = "crash"\nrobot = "F1"\nat = 3.0\n')
+    with pytest.raises(ScenarioError, match=r"crash is a process fault"):
+        sweep(str(crash), [], 1, SHORT, executor=local_executor(1))
+    with pytest.raises(ScenarioError, match=r"no such file"):
+        sweep(str(tmp_path / "missing.toml"), [], 1, SHORT, executor=local_executor(1))
 
 
 def _workers(pid: int) -> list[int]:

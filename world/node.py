@@ -123,6 +123,8 @@ class World:
         self.late_timing: list[tuple[int, str, float]] = []
         self.held_faults: list[tuple[int, str, Fault]] = []
         """Lockstep: (due tick, description, fault) of the process faults still to come, in tick order."""
+        self.told: Any = None
+        """Lockstep with held faults: the subscriber to the launcher's fault events (`hold_for`)."""
         self.obs_pubs = {rid: session.declare_publisher(keys.obs(rid), **BLOCKING) for rid in self.ids}
         self.truth_pub = session.declare_publisher(keys.truth, **BLOCKING)
 
@@ -156,15 +158,19 @@ class World:
     def hold_for(self, faults: tuple[Fault, ...]) -> None:
         """Lockstep: wait at each of these process faults' due ticks for the launcher (`await_faults`)."""
         dt = self.params.dt
-        self.held_faults = sorted(((f.due_tick(dt), f.describe(), f) for f in faults if f.holds_lockstep), key=_first)
+        held = [(f.due_tick(dt), f.describe(), f) for f in faults if f.holds_lockstep]
+        self.held_faults = sorted(held, key=lambda h: h[0])
+        # A ring, read only while holding: events nobody waits for (a thaw, a robot's own) never fill it, which
+        # would block the session's receiving thread.
+        self.told = self.session.declare_subscriber(self.keys.event("fault") + "/**", zenoh.handlers.RingChannel(256))
 
     def faults_due(self) -> bool:
         """Whether a held process fault is due at this tick (its observations not yet out)."""
         return bool(self.held_faults) and self.held_faults[0][0] <= self.tick
 
-    def await_faults(self, told: Any) -> None:
-        """Hold this tick until the launcher's fault events (from `told`) say it has carried out every fault due now.
-        A robot whose process it killed is failed at once, on this very tick, not when its liveliness goes."""
+    def await_faults(self) -> None:
+        """Hold this tick until the launcher's fault events say it has carried out every fault due now. A robot
+        whose process it killed is failed at once, on this very tick, not when its liveliness goes."""
         due = {spec: f for k, spec, f in self.held_faults if k <= self.tick}
         self.held_faults = [held for held in self.held_faults if held[0] > self.tick]
         deadline = last = time.monotonic()
@@ -174,16 +180,15 @@ class World:
             if now - last > STALL:
                 deadline += now - last  # the world itself was stopped (a world-loss outage): not the launcher
             last = now
-            sample = told.try_recv()
+            sample = self.told.try_recv()  # after reading the clock: at the deadline the queue is looked at once more
             if sample is None:
-                if now > deadline and (sample := told.try_recv()) is None:
+                if now > deadline:
                     raise TransportError(
                         f"world: held at tick {self.tick} for {FAULT_PATIENCE:g} s: the launcher never said it "
                         f"carried out {', '.join(repr(spec) for spec in due)}"
                     )
-                if sample is None:
-                    time.sleep(0.001)
-                    continue
+                time.sleep(0.001)
+                continue
             try:
                 e = decode_event(sample.payload.to_bytes())
                 if str(sample.key_expr) != self.keys.event(e.kind, e.robot):
@@ -479,12 +484,8 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
         if options.clock == "realtime":
             world.pacer = Pacer(config.params.dt, math.inf)
         watcher = _Watcher(session, keys, world.pacer, config.params.dt)
-        told = None
         if options.faults and options.clock == "lockstep":
             world.hold_for(options.faults)
-            # A ring, read only while holding: events nobody waits for (a thaw, a robot's own) never fill it, which
-            # would block the session's receiving thread.
-            told = session.declare_subscriber(keys.event("fault") + "/**", zenoh.handlers.RingChannel(256))
         try:
             wanted = {keys.alive(rid) for rid in ids} | {keys.service(s) for s in options.await_services}
             await_tokens(session, wanted, options.start_timeout, "world")
@@ -492,7 +493,7 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
             world.put(keys.roster, encode_map("roster", {"processes": roster}))
             watcher.start()
             with STOP.interruptible():
-                _loop(world, inbox, watcher, config.ticks, options.clock, "recorder" in options.await_services, told)
+                _loop(world, inbox, watcher, config.ticks, options.clock, "recorder" in options.await_services)
             world.publish_timing()
             world.put(keys.stats, encode_map("stats", world.stats.as_map()))
             world.publish_event(Event("end", world.state.time(config.params.dt), "", f"{world.stats.ticks} ticks"))
@@ -505,16 +506,14 @@ def run_world(config: WorldConfig, options: WorldOptions) -> int:
             pass
         finally:
             watcher.close()
-            if told is not None:
-                told.undeclare()
+            if world.told is not None:
+                world.told.undeclare()
             token.undeclare()
             info.undeclare()
     return 0
 
 
-def _loop(
-    world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, recorded: bool, told: Any = None
-) -> None:
+def _loop(world: World, inbox: Any, watcher: _Watcher, ticks: int, clock: str, recorded: bool) -> None:
     started = world.run_started = world.last_check = time.perf_counter()
     lockstep = clock == "lockstep"
     pacer = world.pacer
@@ -535,25 +534,19 @@ def _loop(
             world.accept(key, sample.payload.to_bytes())
         # Lockstep also waits for the recorder, when there is one, to be there and to keep up: its loss is bounded.
         if lockstep and world.ready() and (not recorded or watcher.recorder_ready(world.tick)):
-            _advance(world, ticks, False, told=told)
+            _advance(world, ticks, False)
     world.stats.wall_time = time.perf_counter() - started
     world.stats.overruns = pacer.overruns if pacer is not None else 0
 
 
-def _advance(world: World, ticks: int, late: bool, deadline: float | None = None, told: Any = None) -> None:
+def _advance(world: World, ticks: int, late: bool, deadline: float | None = None) -> None:
     truth, events = world.end_tick()
     world.started_late = late
-    said = False
-    if told is not None and world.faults_due() and world.tick < ticks:
-        # The launcher injects a fault once it sees the tick before it: that truth goes out first.
-        world.publish_truth(truth, events)
-        said = True
-        world.await_faults(told)
+    holding = world.tick < ticks and world.faults_due()
+    if holding:
+        world.publish_truth(truth, events)  # first: the launcher injects a fault once it sees the tick before it
+        world.await_faults()
     if world.tick < ticks:
         world.begin_tick(deadline)
-    if not said:
+    if not holding:
         world.publish_truth(truth, events)
-
-
-def _first(held: tuple[int, str, Fault]) -> int:
-    return held[0]

@@ -144,7 +144,6 @@ def test_a_lockstep_world_holds_at_a_process_fault_until_the_launcher_says_it_is
     crashes = (Fault("crash", at=0.02, robot="F1"), Fault("crash", at=0.02, robot="F2"))
     with _column_world("worldnodetest5", "lockstep") as world:
         keys = world.keys
-        told = world.session.declare_subscriber(keys.event("fault") + "/**", zenoh.handlers.FifoChannel(16))
         world.hold_for((*crashes, Fault("world-loss", at=0.01)))  # a world loss stops the world: not held for
         _through_tick(world, 1)
         assert not world.faults_due()
@@ -158,12 +157,13 @@ def test_a_lockstep_world_holds_at_a_process_fault_until_the_launcher_says_it_is
         said("F1", crashes[1])  # F1 speaking for F2 (a robot may put on its own event keys): not the launcher
         said("F1", crashes[0])
         said("F2", crashes[1])
-        world.await_faults(told)
+        world.await_faults()
         assert world.lost == {"F1", "F2"} and world.stats.invalid == 1 and not world.faults_due()
 
         monkeypatch.setattr("formation.world.node.FAULT_PATIENCE", 0.2)
+        world.told.undeclare()
         world.hold_for((Fault("freeze", at=0.05, robot="R", hold=1.0),))
         _through_tick(world, 5)
         with pytest.raises(TransportError, match=r"the launcher never said it carried out 'freeze at=0\.05"):
-            world.await_faults(told)
-        told.undeclare()
+            world.await_faults()
+        world.told.undeclare()

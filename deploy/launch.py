@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import functools
 import os
 import signal
 import subprocess
@@ -134,7 +135,7 @@ class Launch:
             self._spawn_agent(rid)
         return self.endpoint
 
-    @property
+    @functools.cached_property
     def held_faults(self) -> tuple[Fault, ...]:
         """Lockstep: the process faults the world holds for at their due ticks, so that each lands on the same tick
         in every run; in realtime the wall clock does not wait, and a fault lands when the launcher sees its time."""

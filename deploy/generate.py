@@ -186,7 +186,7 @@ def start_poses(spec: FleetSpec, offsets: Sequence[tuple[float, float]]) -> list
     points = slot_points(offsets)
     xs, ys = [p[0] for p in points] + [0.0], [p[1] for p in points] + [0.0]
     cx, cy = (max(xs) + min(xs)) / 2.0, (max(ys) + min(ys)) / 2.0
-    gap = spec.body.unsafe_distance + START_MARGIN * spec.body.scale
+    gap = start_gap(spec.body)
     room = BOX_ROOM * len(offsets) * gap * gap
     if spec.scatter is None:
         width, height = max(xs) - min(xs) + 2 * spec.spacing, max(ys) - min(ys) + 2 * spec.spacing
@@ -228,6 +228,11 @@ def draw_points(
     return poses
 
 
+def start_gap(body: Body) -> float:
+    """The least distance between two start positions: 2(D + d) and START_MARGIN in proportion to the body."""
+    return body.unsafe_distance + START_MARGIN * body.scale
+
+
 def start_box(scenario: Scenario, pad: float | None = None) -> tuple[float, float, float, float]:
     """The box of random starts for a scenario: its robots' start positions and its followers' slots at
     t = 0 (offsets from the leader's start pose), with `pad` metres on every side (START_PAD for its body)."""
@@ -260,7 +265,7 @@ def random_starts(
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, trial]))
     fixed = [(r.pose[0], r.pose[1]) for r in scenario.robots if r.role == "leader"]
-    gap = scenario.body.unsafe_distance + START_MARGIN * scenario.body.scale
+    gap = start_gap(scenario.body)
     poses = draw_points(rng, len(scenario.followers), box or start_box(scenario), fixed, gap)
     return {f.id: pose for f, pose in zip(scenario.followers, poses, strict=True)}
 

@@ -18,6 +18,7 @@ import numpy.typing as npt
 from formation.agents.geometry import slot_point
 from formation.agents.progress import Progress, ProgressParams, advance
 from formation.protocol.body import Body
+from formation.protocol.errors import InputError
 from formation.protocol.messages import MODES, Truth
 from formation.protocol.unicycle import wrap_angle
 
@@ -177,10 +178,24 @@ AXES = ("dx", "dy", "dtheta")
 
 
 def window_rows(traj: Trajectory, window: tuple[float, float] | None) -> npt.NDArray[np.bool_]:
-    """The ticks of the steady-state window (default: the second half of the run)."""
+    """The ticks of the steady-state window (default: the second half of the run); a window given must hold one."""
     times = traj.times
+    if window is not None:
+        return window_ticks(times, window)
     duration = float(times[-1] + traj.dt) if len(times) else 0.0
-    lo, hi = window if window is not None else (duration / 2.0, duration)
+    return _between(times, duration / 2.0, duration)
+
+
+def window_ticks(times: FloatArray, window: tuple[float, float]) -> npt.NDArray[np.bool_]:
+    """Which of the run's tick `times` lie in `window` (s). InputError if none: every statistic over it would be nan."""
+    rows = _between(times, *window)
+    if not rows.any():
+        span = f"from {times[0]:g} to {times[-1]:g} s" if len(times) else "none"
+        raise InputError(f"--window {window[0]:g} {window[1]:g}: holds no tick of the run (its ticks: {span})")
+    return rows
+
+
+def _between(times: FloatArray, lo: float, hi: float) -> npt.NDArray[np.bool_]:
     rows: npt.NDArray[np.bool_] = (times >= lo - 1e-9) & (times <= hi + 1e-9)
     return rows
 

@@ -23,6 +23,18 @@ def _window(values: Sequence[float] | None) -> tuple[float, float] | None:
     return lo, hi
 
 
+def _run_window(values: Sequence[float] | None, ticks: int, dt: float) -> tuple[float, float] | None:
+    """`--window` for a run not made yet: it must hold one of the run's ticks, said before the run, not after."""
+    window = _window(values)
+    if window is not None:
+        import numpy as np
+
+        from formation.analysis.metrics import window_ticks
+
+        window_ticks(np.arange(ticks, dtype=np.float64) * dt, window)  # a Trajectory's times, as its rows are
+    return window
+
+
 def _jsonable(value: Any) -> Any:
     """JSON has no inf/nan: write them as null so every consumer can parse the document."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -94,27 +106,29 @@ def _print_summary(doc: dict[str, Any], as_json: bool) -> None:
         print(format_summary(doc))
 
 
-def _scenario_path(args: argparse.Namespace) -> str:
-    """The scenario argument: a file, or the name of a bundled scenario (default: column)."""
+def _scenario_path(args: argparse.Namespace, installed: str | None = None) -> str:
+    """The scenario argument: a file, or the name of a bundled scenario (default: column), found in the
+    `installed` copy of formation.deploy if given (the installation a compiled build was restarted from)."""
     from pathlib import Path
 
-    from formation.deploy.scenario import bundled, bundled_names
+    from formation.deploy.scenario import SCENARIO_DIR, bundled, bundled_names
 
     name = args.scenario if args.scenario is not None else "column"
     if not Path(name).exists() and name in bundled_names():
-        return str(bundled(name))
+        shipped = Path(installed, SCENARIO_DIR, f"{name}.toml") if installed else None
+        return str(shipped if shipped is not None and shipped.is_file() else bundled(name))
     return str(name)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: it may become another process
+    installed = _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: may exec a build
     from formation.deploy.scenario import load_scenario
     from formation.deploy.simulate import simulate
     from formation.world.faults import refuse_process_faults
 
-    window = _window(args.window)
-    path = _scenario_path(args)
+    path = _scenario_path(args, installed)
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
+    window = _run_window(args.window, scenario.run.ticks, scenario.run.dt)
     refuse_process_faults(scenario.faults, "simulate")
     result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
     _print_summary(result.summary(window), args.json)
@@ -122,30 +136,34 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 SWITCHED = "FORMATION_SWITCHED_ENGINE"
-"""Set in the environment of a command that `_on_engine` restarted on a build: it must then run compiled."""
+"""Set in the environment of a command that `_on_engine` restarted on a build: it must then run compiled. Its
+value is the folder of the installation's formation.deploy, whose bundled scenarios the command names."""
 
 
-def _on_engine(wanted: str | None, who: str, argv: Sequence[str]) -> None:
+def _on_engine(wanted: str | None, who: str, argv: Sequence[str]) -> str | None:
     """Make this process run the wanted engine: asked for the compiled one while interpreted, it becomes the same
     command (`argv`) started from the build (built now if the cache lacks it), once; otherwise it must be
     running it already. Asked for none, it runs compiled if this version's build is cached (`cached_build`),
-    interpreted if not: the two give the same numbers, so only the speed depends on the cache."""
+    interpreted if not: the two give the same numbers, so only the speed depends on the cache. Returns the
+    installation's formation.deploy folder if this process was restarted on a build, else None."""
     import os
 
     from formation.deploy.compiled import build_for, child_command, require_engine
 
-    switched = SWITCHED in os.environ
-    target = None if switched else build_for(wanted)
+    installed = os.environ.get(SWITCHED)
+    target = None if installed is not None else build_for(wanted)
     if target is not None:
         command = [*child_command(target, environment=True), *argv]
         sys.stdout.flush()
         sys.stderr.flush()
-        os.execve(command[0], command, {**os.environ, SWITCHED: "1"})  # same pid: signals, exit code
-    if wanted is None and not switched:
-        return  # the default: compiled already, or interpreted with no build cached
+        here = os.path.dirname(os.path.abspath(__file__))
+        os.execve(command[0], command, {**os.environ, SWITCHED: here})  # same pid: signals, exit code
+    if wanted is None and installed is None:
+        return None  # the default: compiled already, or interpreted with no build cached
     hint = "its build did not load compiled" if wanted != "python" else "PYTHONPATH holds a compiled build"
     require_engine(wanted or "compiled", who, hint)
     os.environ.pop(SWITCHED, None)  # done: nothing this process starts inherits it
+    return installed or None
 
 
 def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:
@@ -189,10 +207,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from formation.deploy.scenario import load_scenario
     from formation.protocol.keys import FleetKeys
 
-    window = _window(args.window)
     FleetKeys(args.fleet)  # a bad fleet name is bad input, said once, before any process starts
     path = _scenario_path(args)
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
+    window = _run_window(args.window, scenario.run.ticks, scenario.run.dt)
     out = Path(args.out) if args.out else default_log_path()
     netns = _namespaces(args, scenario)
     _check_profile(args, scenario.ids)

@@ -7,6 +7,7 @@ import pytest
 
 from formation.analysis.metrics import MODE_CODE, MetricParams, Trajectory, summarize
 from formation.protocol.body import Body
+from formation.protocol.errors import InputError
 
 PARAMS = MetricParams(Body(D=3.0, d=1.0), tolerance=0.5)
 
@@ -58,6 +59,13 @@ def test_steady_statistics_over_a_window() -> None:
     assert dx["mean"] == pytest.approx(15.2)
     assert dx["amplitude"] == pytest.approx(2.0)
     assert doc["steady"]["F"]["dy"] == {"mean": 0.0, "amplitude": 0.0}
+
+
+@pytest.mark.parametrize("window", [(9.5, 20.0), (-3.0, -0.5), (4.2, 4.8)])
+def test_a_window_that_holds_no_tick_is_refused_not_summarized_as_nan(window: tuple[float, float]) -> None:
+    with pytest.raises(InputError, match=r"holds no tick of the run \(its ticks: from 0 to 9 s\)"):
+        summarize(straight(10, np.zeros(10)), PARAMS, window)
+    assert summarize(straight(10, np.zeros(10)), PARAMS, (8.5, 9.5))["steady"]["F"]["dx"]["amplitude"] == 0.0
 
 
 def test_compare_and_summarize_give_the_same_steady_state_over_the_same_rows() -> None:

@@ -275,6 +275,11 @@ def test_compiled_simulate_sweep_and_run_give_the_interpreted_numbers(cli: Cli, 
     assert default.returncode == 0 and "building" not in default.stderr, default.stderr
     assert _without_wall_time(default.stdout) == _without_wall_time(interpreted.stdout)
     assert time.time() - (build / DONE).stat().st_mtime < 60.0
+    # A bundled scenario is named by the installation's file under every engine, never by the build's copy of it.
+    bad = ("simulate", "column", "--set", "run.dt=0")
+    named = [cli(*bad, *how, env=env) for how in ((), ("--engine", "python"), ("--engine", "compiled"))]
+    assert [r.returncode for r in named] == [2, 2, 2] and len({r.stderr for r in named}) == 1, named
+    assert named[0].stderr.startswith(f"formation: error: {bundled('column')}: run.dt: "), named[0].stderr
     refused = cli(*args, "--engine", "python", env=compiled_env)
     assert refused.returncode == 1 and refused.stderr.count("\n") == 1 and "compiled engine" in refused.stderr
 

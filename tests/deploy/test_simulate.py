@@ -164,6 +164,17 @@ def test_cli_json_document_has_the_documented_fields(cli: Cli) -> None:
     assert set(doc["steady"]["F1"]) == {"dx", "dy", "dtheta"}
 
 
+@pytest.mark.process
+def test_a_window_that_holds_no_tick_is_one_line_and_exit_2_before_the_run(cli: Cli, tmp_path: Path) -> None:
+    log = tmp_path / "never.mcap"
+    for command in ("simulate", "run"):
+        proc = cli(command, "line", "--window", "300", "400", "--out", str(log), timeout=60)
+        assert proc.returncode == 2 and proc.stdout == "", proc.stderr
+        refused = "formation: error: --window 300 400: holds no tick of the run (its ticks: from 0 to 199.99 s)\n"
+        assert proc.stderr == refused
+    assert not log.exists()  # refused before any simulation or process started
+
+
 @pytest.mark.parametrize(("name", "mode"), [("column", "ll_follower"), ("line", "ll_rear")])
 def test_the_paper_rules_alone_also_reproduce_section_5_1(name: str, mode: str) -> None:
     sc = scenario(name, "supervisor.rules=paper")

@@ -8,10 +8,13 @@ import math
 import signal
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from formation.protocol.errors import FormationError, Interrupted, ScenarioError
 from formation.protocol.stop import STOP, follow_parent
+
+if TYPE_CHECKING:
+    from pathlib import Path
 
 
 def _window(values: Sequence[float] | None) -> tuple[float, float] | None:
@@ -212,6 +215,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     window = _run_window(args.window, scenario.run.ticks, scenario.run.dt)
     out = Path(args.out) if args.out else default_log_path()
+    _can_write(out)  # the recorder's file, said before any process starts
     netns = _namespaces(args, scenario)
     _check_profile(args, scenario.ids)
     compiled = None
@@ -551,7 +555,8 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
 
     offsets = tuple((r, l) for r, l in args.slot or ())
     if (args.shape is None) == (not offsets):
-        raise ScenarioError("--shape", "SHAPE", "give a --shape or the slots one by one (--slot R L), not both")
+        neither = "give a --shape or the slots one by one (--slot R L)"
+        raise ScenarioError("--shape", "SHAPE", neither + (", not both" if offsets else ""))
     shape = args.shape or GIVEN_SLOTS
     robots = args.robots if args.robots is not None or not offsets else len(offsets) + 1
     if robots is None:
@@ -583,6 +588,12 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
         body = Body(D, d, delta)
     if not args.tolerance > 0:
         raise ScenarioError("--tolerance", "T", f"must be > 0, got {args.tolerance:g}")
+    if args.limits and not (args.limits[0] > 0 and args.limits[1] > 0):
+        raise ScenarioError("--limits", "V W", f"needs V > 0 and W > 0, got {args.limits[0]:g} {args.limits[1]:g}")
+    for flag, metavar, value in (("--dt", "DT", args.dt), ("--duration", "DURATION", args.duration)):
+        if not (math.isfinite(value) and value > 0):
+            raise ScenarioError(flag, metavar, f"must be finite and > 0, got {value:g}")
+    _seed_given(args.seed)
     if not math.isfinite(args.lead_turn):
         raise ScenarioError("--lead-turn", "W", f"must be finite, got {args.lead_turn:g}")
     spec = FleetSpec(
@@ -610,6 +621,22 @@ def _cmd_compile(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seed_given(seed: int) -> None:
+    if seed < 0:  # numpy's generators take none below 0
+        raise ScenarioError("--seed", "SEED", f"must be >= 0, got {seed}")
+
+
+def _can_write(path: Path) -> None:
+    """Raise the OSError that writing `path` would, now: its folder is made and the file opened (removed if new)."""
+    if not path.parent.exists():
+        path.parent.mkdir(parents=True)
+    existed = path.exists()
+    with path.open("ab"):
+        pass
+    if not existed:
+        path.unlink()
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
@@ -624,7 +651,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise ScenarioError("--trials", "N", f"must be at least 1, got {args.trials}")
     if args.workers < 1:
         raise ScenarioError("--workers", "N", f"must be at least 1, got {args.workers}")
+    _seed_given(args.seed)
     path = _scenario_path(args)
+    if axes:
+        _can_write(Path(args.out))  # before the trials: a bad --out must not cost the sweep
     if args.scheduler:  # a cluster's workers run their own install, interpreted
         if args.engine == "compiled":
             raise ScenarioError("--engine", "compiled", "runs on local workers only (the cluster runs its own install)")
@@ -926,6 +956,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # The reader went away (formation simulate | head): not an error of ours.
         sys.stderr.close()
         return 0
+    except OSError as exc:  # the machine refused a file or folder (one that cannot be created, a full disk)
+        print(f"formation: error: {f'{exc.filename}: ' if exc.filename else ''}{exc.strerror or exc}", file=sys.stderr)
+        return 1
     return 130 if STOP else code
 
 

@@ -258,7 +258,7 @@ def test_a_formation_with_a_slot_ahead_of_the_leader_forms() -> None:
     ("words", "flag", "problem"),
     [
         (["--shape", "wedge", "--slot", "1", "20", "--robots", "2", "--spacing", "9"], "--shape", "not both"),
-        (["--robots", "3", "--spacing", "9"], "--shape", "give a --shape"),
+        (["--robots", "3", "--spacing", "9"], "--shape", "give a --shape or the slots one by one (--slot R L)\n"),
         (["--shape", "wedge", "--spacing", "9"], "--robots", "is needed"),
         (["--slot", "10", "15", "--robots", "3"], "--robots", "1 slots make 2 robots"),
         (["--slot", "10", "15", "--slot", "12", "16"], "--slot", "within 2(D + d)"),
@@ -267,6 +267,10 @@ def test_a_formation_with_a_slot_ahead_of_the_leader_forms() -> None:
         (["--slot", "0", "0"], "--slot", "on the leader"),
         (["--slot", "10", "15", "--slot", "10", "15"], "--slot", "given twice"),
         (["--slot", "10", "15", "--range", "nan"], "--range", "must be > 0"),
+        (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--seed", "-1"], "--seed", "must be >= 0, got -1"),
+        (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--limits", "0", "1"], "--limits", "V > 0 and W > 0"),
+        (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--dt", "0"], "--dt", "must be finite and > 0"),
+        (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--duration", "inf"], "--duration", "finite and > 0"),
     ],
 )
 def test_bad_slot_options_say_one_line_naming_the_option(

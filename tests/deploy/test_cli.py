@@ -1,0 +1,34 @@
+"""The command line's own checks, in process: what it refuses, and how it says so."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from formation.deploy.cli import main
+
+
+@pytest.mark.parametrize(
+    ("words", "written"),
+    [
+        (["scenario", "--shape", "wedge", "--spacing", "10", "--robots", "3", "--out", "{file}/s.toml"], "s.toml"),
+        (["certs", "--out", "{file}/certs"], "certs"),
+        (["sweep", "column", "--trials", "1", "--vary", "loss.p=0,0.1", "--out", "{file}/h.png"], "h.png"),
+        (["plot", "{log}", "--out", "{file}/plots"], "plots"),
+    ],
+)
+def test_an_output_that_cannot_be_written_is_one_line_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], words: list[str], written: str
+) -> None:
+    """A folder that is a file: the machine's refusal, named by path, before any work (the sweep's trials too)."""
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    log = tmp_path / "never-read.mcap"  # plot makes its folder before it reads the log
+    assert main([w.replace("{file}", str(blocked)).replace("{log}", str(log)) for w in words]) == 1
+    assert capsys.readouterr().err == f"formation: error: {blocked / written}: Not a directory\n"
+
+
+def test_a_negative_sweep_seed_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sweep", "column", "--trials", "1", "--seed", "-1"]) == 2
+    assert capsys.readouterr().err == "formation: error: --seed: SEED: must be >= 0, got -1\n"

@@ -304,7 +304,7 @@ def _cmd_agent(args: argparse.Namespace) -> int:
     from formation.protocol.transport import ZenohOptions
 
     _require_engine(args, f"robot {args.id}")
-    scenario = load_scenario(args.scenario, args.set or (), args.controller)
+    scenario = load_scenario(_scenario_path(args), args.set or (), args.controller)
     options = AgentOptions(
         ZenohOptions.from_args(args, args.id), tuple(args.await_service or ()), args.start_timeout, args.world_timeout
     )
@@ -318,7 +318,7 @@ def _cmd_world(args: argparse.Namespace) -> int:
     from formation.world.node import WorldOptions, run_world
 
     _require_engine(args, "the world")
-    scenario = load_scenario(args.scenario, args.set or (), None, args.fault or ())
+    scenario = load_scenario(_scenario_path(args), args.set or (), None, args.fault or ())
     # Process faults of the scenario file are the launcher's; given here by flag they could do nothing.
     refuse_process_faults(scenario.faults[len(scenario.faults) - len(args.fault or ()) :], "world")
     options = WorldOptions(
@@ -358,14 +358,15 @@ def _cmd_record(args: argparse.Namespace) -> int:
     from formation.deploy.record import RecordConfig, run_recorder
     from formation.protocol.transport import ZenohOptions
 
-    text, body = None, None
+    text, body, path = None, None, ""
     if args.scenario is not None:
         from formation.deploy.scenario import load_scenario
 
-        body = load_scenario(args.scenario, args.set or (), args.controller, args.fault or ()).body
-        text = Path(args.scenario).read_bytes()
+        path = _scenario_path(args)
+        body = load_scenario(path, args.set or (), args.controller, args.fault or ()).body
+        text = Path(path).read_bytes()
     metadata = run_metadata(
-        args.scenario or "", list(args.set or ()), args.controller, fleet=args.fleet, clock=args.clock,
+        path, list(args.set or ()), args.controller, fleet=args.fleet, clock=args.clock,
         faults=args.fault or (),
     )  # fmt: skip
     return run_recorder(RecordConfig(Path(args.out), text, metadata, body), ZenohOptions.from_args(args, "recorder"))
@@ -901,14 +902,14 @@ def build_parser() -> argparse.ArgumentParser:
     agent = command("agent", "run one robot: observations in, command and broadcast out", "edits", "controller",
                     "start", "zenoh")  # fmt: skip
     agent.add_argument("--id", required=True, help="the robot's id in the scenario")
-    agent.add_argument("--scenario", required=True, help="scenario TOML file")
+    agent.add_argument("--scenario", required=True, help="scenario TOML file, or a bundled scenario's name")
     agent.add_argument("--world-timeout", type=float, default=3.0, help="seconds without observations before v = 0")
     agent.add_argument("--engine", choices=ENGINES, help="refuse to start unless running this engine")
     agent.set_defaults(handler=_cmd_agent, interruptible=False)
 
     world = command("world", "run the world: physics, channel model, ground truth", "edits", "faults", "clock",
                     "start", "zenoh")  # fmt: skip
-    world.add_argument("--scenario", required=True, help="scenario TOML file")
+    world.add_argument("--scenario", required=True, help="scenario TOML file, or a bundled scenario's name")
     world.add_argument(
         "--command-timeout", type=float, default=2.0, help="seconds without a command before a robot is failed"
     )
@@ -923,7 +924,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rec = command("record", "record every sample of the fleet to MCAP", "edits", "controller", "faults", "zenoh")
     rec.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
-    rec.add_argument("--scenario", help="scenario file to attach to the log")
+    rec.add_argument("--scenario", help="scenario file (or bundled scenario's name) to attach to the log")
     rec.add_argument("--clock", choices=("", *CLOCKS), default="", help="the world's clock, noted in the metadata")
     rec.set_defaults(handler=_cmd_record, interruptible=False)
 

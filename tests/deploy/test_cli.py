@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from formation.deploy.cli import main
+from formation.deploy.scenario import bundled
 
 
 @pytest.mark.parametrize(
@@ -32,3 +33,10 @@ def test_an_output_that_cannot_be_written_is_one_line_and_exit_1(
 def test_a_negative_sweep_seed_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sweep", "column", "--trials", "1", "--seed", "-1"]) == 2
     assert capsys.readouterr().err == "formation: error: --seed: SEED: must be >= 0, got -1\n"
+
+
+@pytest.mark.parametrize("command", [["agent", "--id", "F9"], ["world", "--fault", "crash robot=F9 at=1"]])
+def test_the_processes_take_a_bundled_scenario_by_name(capsys: pytest.CaptureFixture[str], command: list[str]) -> None:
+    """As simulate and run do: the name is the installation's file (here refused for a robot it lacks, before Zenoh)."""
+    assert main([*command, "--scenario", "column"]) == 2
+    assert capsys.readouterr().err.startswith(f"formation: error: {bundled('column')}: ")

@@ -7,6 +7,7 @@ to them it adds channel statistics, each robot's mode timeline and the contact a
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -208,7 +209,9 @@ def steady_state(
         # The slot relative to the reference: dx = x_r - x_slot, dy = y_r - y_slot.
         sx, sy = slot_point(0.0, 0.0, np.cos(ref_theta), np.sin(ref_theta), r, l)
         phi = (slot_angles or {}).get(rid, 0.0)
-        ideal = {"dx": -float(np.mean(sx)), "dy": -float(np.mean(sy)), "dtheta": float(wrap_angle(-phi))}
+        # No tick to average (it was the reference all through the window): nan, as steady_stats says.
+        dx, dy = (-float(np.mean(sx)), -float(np.mean(sy))) if sel.any() else (math.nan, math.nan)
+        ideal = {"dx": dx, "dy": dy, "dtheta": float(wrap_angle(-phi))}
         stats = steady_stats(traj, rid, window)
         out[rid] = {axis: {**stats[axis], "ideal": ideal[axis]} for axis in AXES}
     return out

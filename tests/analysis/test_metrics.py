@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import warnings
+
 import numpy as np
 import pytest
 
@@ -83,3 +86,17 @@ def test_compare_and_summarize_give_the_same_steady_state_over_the_same_rows() -
     for axis in ("dx", "dy", "dtheta"):
         assert {k: compared[axis][k] for k in ("mean", "amplitude")} == summary[axis]
     assert summary["dx"]["mean"] == pytest.approx(15.0 + float(np.mean(gaps[2:7])))
+
+
+def test_a_follower_that_was_the_reference_all_through_the_window_is_nan_without_a_warning() -> None:
+    from formation.analysis.report import steady_state
+
+    base = straight(10, np.zeros(10))
+    reference = base.reference.copy()
+    reference[4:] = 1  # R failed at t = 4: F was the reference through the window (5, 9)
+    traj = Trajectory(base.ids, base.dt, base.ticks, base.poses, base.modes, reference, base.offsets)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "Mean of empty slice" once reached compare's output
+        compared = steady_state(traj, (5.0, 9.0))["F"]
+    assert all(math.isnan(compared[axis][k]) for axis in ("dx", "dy") for k in ("mean", "amplitude", "ideal"))
+    assert compared["dtheta"]["ideal"] == 0.0

@@ -34,7 +34,10 @@ def _run_window(values: Sequence[float] | None, ticks: int, dt: float) -> tuple[
 
         from formation.analysis.metrics import window_ticks
 
-        window_ticks(np.arange(ticks, dtype=np.float64) * dt, window)  # a Trajectory's times, as its rows are
+        # The ticks nearest its start, and the run's first and last, decide it (no array of every tick's time).
+        first = math.ceil(window[0] / dt)
+        near = {min(max(k, 0), ticks - 1) for k in (0, ticks - 1, first - 1, first, first + 1)}
+        window_ticks(np.array(sorted(near), dtype=np.float64) * dt, window)  # times as a Trajectory's are
     return window
 
 

@@ -6,6 +6,7 @@ only the transport differs, which is why a lockstep run and this loop give byte-
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from formation.agents.agent import AgentState, agent_step
 from formation.analysis.metrics import Trajectory, summary_document
 from formation.deploy.scenario import Scenario
 from formation.protocol.collector import collector_paused
+from formation.protocol.errors import ScenarioError
 from formation.protocol.keys import FleetKeys
 from formation.protocol.messages import Broadcast, Event, Truth
 from formation.protocol.wire import encode_broadcast, encode_command, encode_event, encode_observation, encode_truth
@@ -40,6 +42,23 @@ Sink = Callable[[str, bytes, float], None]
 """Receives every message the run would put on the wire: (key, msgpack payload, simulated time)."""
 
 
+HELD_PER_ROBOT_TICK = 600
+"""Bytes a run in process holds per robot and tick until it ends (its ground truth): 450-540 measured, column, grid9."""
+
+
+def refuse_beyond_memory(scenario: Scenario) -> None:
+    """Refuse, before it starts, a run whose ground truth cannot fit in this machine's memory: it would compute
+    for hours and then be killed with nothing to show (a mistyped run.duration, for instance)."""
+    robot_ticks = scenario.run.ticks * len(scenario.ids)
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if robot_ticks * HELD_PER_ROBOT_TICK > have:
+        raise ScenarioError(
+            scenario.source, "run.duration",
+            f"{scenario.run.duration:g} s at dt = {scenario.run.dt:g} s is {robot_ticks:.3g} robot-ticks, whose ground "
+            f"truth (about {HELD_PER_ROBOT_TICK} B each) would not fit in this machine's {have / 2**30:.1f} GiB",
+        )  # fmt: skip
+
+
 def simulate(scenario: Scenario, sink: Sink | None = None, keys: FleetKeys | None = None) -> SimResult:
     """Run the scenario to the end in this process and return its ground truth.
 
@@ -47,6 +66,7 @@ def simulate(scenario: Scenario, sink: Sink | None = None, keys: FleetKeys | Non
     exactly as the distributed runtime publishes it. Process faults need real processes: refused here.
     """
     refuse_process_faults(scenario.faults, "simulate")
+    refuse_beyond_memory(scenario)
     with collector_paused():  # a tick's messages and states are acyclic: reference counting frees them
         return _simulate(scenario, sink, keys or FleetKeys())
 

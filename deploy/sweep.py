@@ -213,6 +213,7 @@ def sweep(
     process fault, an axis given twice, a value its fault refuses such as loss.p=2) is refused here, before any
     trial, rather than in a worker."""
     from formation.deploy.scenario import load_scenario
+    from formation.deploy.simulate import refuse_beyond_memory
 
     labels = [a.label for a in axes]
     for label in labels:
@@ -220,6 +221,7 @@ def sweep(
             raise ScenarioError("--vary", label, "is given twice: give one axis per key, with all its values")
     scenario = load_scenario(path, overrides)
     refuse_process_faults(scenario.faults, "sweep")
+    refuse_beyond_memory(scenario)  # each trial holds its ground truth in its worker: said before any starts
     text = Path(path).read_text(encoding="utf-8")
     points = list(itertools.product(*(a.values for a in axes)))
     plans = [tuple(_faults(axes, point)) for point in points]

@@ -40,3 +40,11 @@ def test_the_processes_take_a_bundled_scenario_by_name(capsys: pytest.CaptureFix
     """As simulate and run do: the name is the installation's file (here refused for a robot it lacks, before Zenoh)."""
     assert main([*command, "--scenario", "column"]) == 2
     assert capsys.readouterr().err.startswith(f"formation: error: {bundled('column')}: ")
+
+
+def test_a_run_too_long_to_hold_is_refused_before_it_starts(capsys: pytest.CaptureFixture[str]) -> None:
+    """1e9 s of the column is 3e11 robot-ticks: refused at once, the window checked without an array of them all."""
+    assert main(["simulate", "--set", "run.duration=1e9", "--window", "300", "400", "--engine", "python"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"formation: error: {bundled('column')}: run.duration: 1e+09 s at dt = 0.01 s is 3e+11 ")
+    assert "robot-ticks, whose ground truth (about 600 B each) would not fit in this machine" in err, err

@@ -58,8 +58,10 @@ def format_summary(doc: dict[str, Any]) -> str:
     separation = (
         f"{doc['min_separation']:.3f} m ({'-'.join(pair)} at t = {doc['min_separation_time']:.2f} s)" if pair else "-"
     )
+    simulated = doc["ticks"] * doc["dt"]
+    cut = f"{simulated:.6g} of " if not math.isclose(simulated, doc["duration"]) else ""  # an interrupted run's log
     lines = [
-        f"scenario {doc['scenario']}  controller {doc['controller']}  {doc['duration']:g} s simulated "
+        f"scenario {doc['scenario']}  controller {doc['controller']}  {cut}{doc['duration']:g} s simulated "
         f"in {doc['ticks']} ticks of {doc['dt']:g} s, {doc['wall_time']:.2f} s wall",
         f"min separation {separation}  contacts {doc['contacts']}  unsafe {doc['unsafe_time']:.2f} s  "
         f"converged {'yes' if doc['converged'] else 'NO'}",
@@ -127,7 +129,7 @@ def _scenario_path(args: argparse.Namespace, installed: str | None = None) -> st
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    installed = _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: may exec a build
+    installed = _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: may run the build
     from formation.deploy.scenario import load_scenario
     from formation.deploy.simulate import simulate
     from formation.world.faults import refuse_process_faults
@@ -142,34 +144,46 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 SWITCHED = "FORMATION_SWITCHED_ENGINE"
-"""Set in the environment of a command that `_on_engine` restarted on a build: it must then run compiled. Its
+"""Set in the environment of a command that `_on_engine` runs again on a build: it must then run compiled. Its
 value is the folder of the installation's formation.deploy, whose bundled scenarios the command names."""
 
 
 def _on_engine(wanted: str | None, who: str, argv: Sequence[str]) -> str | None:
-    """Make this process run the wanted engine: asked for the compiled one while interpreted, it becomes the same
-    command (`argv`) started from the build (built now if the cache lacks it), once; otherwise it must be
+    """Make this process run the wanted engine: asked for the compiled one while interpreted, it runs the same
+    command (`argv`) again on the build (built now if the cache lacks it; `_rerun_from`), once; otherwise it must be
     running it already. Asked for none, it runs compiled if this version's build is cached (`cached_build`),
     interpreted if not: the two give the same numbers, so only the speed depends on the cache. Returns the
     installation's formation.deploy folder if this process was restarted on a build, else None."""
     import os
 
-    from formation.deploy.compiled import build_for, child_command, require_engine
+    from formation.deploy.compiled import build_for, require_engine
 
     installed = os.environ.get(SWITCHED)
     target = None if installed is not None else build_for(wanted)
     if target is not None:
-        command = [*child_command(target, environment=True), *argv]
-        sys.stdout.flush()
-        sys.stderr.flush()
-        here = os.path.dirname(os.path.abspath(__file__))
-        os.execve(command[0], command, {**os.environ, SWITCHED: here})  # same pid: signals, exit code
+        sys.exit(_rerun_from(target, argv))
     if wanted is None and installed is None:
         return None  # the default: compiled already, or interpreted with no build cached
     hint = "its build did not load compiled" if wanted != "python" else "PYTHONPATH holds a compiled build"
     require_engine(wanted or "compiled", who, hint)
     os.environ.pop(SWITCHED, None)  # done: nothing this process starts inherits it
     return installed or None
+
+
+def _rerun_from(build: Path, argv: Sequence[str]) -> int:
+    """This command again, in this process, on the build: every formation module imported so far is forgotten (none
+    of the build's was imported yet), the build goes first on the import path, and the build's own `main` runs.
+    Restarting the interpreter instead (exec) cost a start-up and the imports again: 0.15-0.2 s of a simulate."""
+    import importlib
+    import os
+
+    os.environ[SWITCHED] = os.path.dirname(os.path.abspath(__file__))  # the installation's formation.deploy
+    for name in [m for m in sys.modules if m == "formation" or m.startswith("formation.")]:
+        del sys.modules[name]
+    sys.path.insert(0, str(build))
+    importlib.invalidate_caches()
+    rerun: Any = importlib.import_module("formation.deploy.cli")
+    return int(rerun.main(argv))
 
 
 def _simulate_to_log(scenario: Any, path: str, args: argparse.Namespace) -> Any:

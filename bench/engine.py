@@ -4,8 +4,8 @@
 
 Builds the compiled engine (deploy/compiled.py; once per source version, cached), then in the same run:
 - `formation simulate column --json` end to end (process start to exit), best of --repeat: interpreted
-  (`--engine python`), with `--engine compiled` and with no `--engine` (the build being cached; both restart the
-  process on it) and with the build on PYTHONPATH;
+  (`--engine python`), with `--engine compiled` and with no `--engine` (the build being cached; both run the
+  command again on it, in the same process) and with the build on PYTHONPATH;
 - `formation sweep column --trials N --json` on --workers local processes, per engine;
 and checks that both engines give the same documents apart from `wall_time` (it exits 1 if not). The ratio
 compiled / interpreted is the gain; the issue's targets (simulate <= 1 s, 1000 trials <= 60 s on two cores)
@@ -49,8 +49,8 @@ def main() -> int:
     engines = {"python": env, "compiled": {**env, "PYTHONPATH": str(where)}}
     same = True
 
-    # The compiled engine three ways: `--engine compiled` and the default with the build cached (the process
-    # restarts itself on the build) and the build on PYTHONPATH (no restart).
+    # The compiled engine three ways: `--engine compiled` and the default with the build cached (the command runs
+    # again on the build, in the same process) and the build on PYTHONPATH (imported first, nothing run twice).
     ways = {
         "python": (["--engine", "python"], env),
         "compiled": (["--engine", "compiled"], env),

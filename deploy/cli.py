@@ -951,11 +951,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _early_build(words: Sequence[str]) -> Path | None:
+    """The cached build a `simulate` given no engine runs on, found before the parser, whose imports of the
+    interpreted core would be wasted on it; None unless the words are `simulate ...` with none that could name an
+    engine (`--engine`, abbreviated or not) or ask for help. The parser's way (`_on_engine`) decides every other
+    case, the same way."""
+    if not words or words[0] != "simulate" or any(w.startswith(("--e", "-h", "--h")) for w in words[1:]):
+        return None
+    import os
+
+    from formation.deploy.compiled import build_for
+
+    return None if SWITCHED in os.environ else build_for(None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     STOP.install()
+    words = list(sys.argv[1:] if argv is None else argv)
+    early = _early_build(words)
+    if early is not None:
+        return _rerun_from(early, words)
     parser = build_parser()
     args = parser.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)  # what a command restarting itself runs again
+    args.argv = words  # what a command run again on a build runs
     # Started by `formation run`: end with it. The recorder is asked to finish its file, the rest just stop.
     follow_parent(signal.SIGTERM if args.command == "record" else signal.SIGKILL)
     try:

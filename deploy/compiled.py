@@ -83,13 +83,15 @@ def _sources() -> dict[str, bytes]:
 
 
 def _mypy_version() -> str:
-    try:
-        from mypy.version import __version__
-    except ImportError:
-        raise CompileError(
-            "the compiled engine needs mypyc, which comes with mypy: pip install 'formation[compiled]'"
-        ) from None
-    return __version__
+    """mypy's version.py as written (its `__version__ = "..."`), found without importing mypy, which costs 17 ms of
+    every simulate that looks for its cached build."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("mypy")
+    if spec is not None and spec.origin:
+        with contextlib.suppress(OSError):
+            return Path(spec.origin).with_name("version.py").read_text()
+    raise CompileError("the compiled engine needs mypyc, which comes with mypy: pip install 'formation[compiled]'")
 
 
 def _cflags() -> str:

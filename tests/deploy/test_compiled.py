@@ -21,6 +21,7 @@ from formation.deploy.compiled import (
     KEY_LENGTH,
     UNUSED_BUILD,
     CompileError,
+    _mypy_version,
     _sources,
     build,
     build_for,
@@ -224,6 +225,17 @@ def test_a_cached_build_is_found_only_when_complete_and_never_built(
 
     monkeypatch.setattr("formation.deploy.compiled._mypy_version", no_mypy)
     assert cached_build(tmp_path) is None  # without mypyc no build can be keyed: interpreted
+
+
+def test_the_key_reads_mypys_version_file_and_without_mypy_says_what_to_install(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import mypy.version
+
+    assert f'"{mypy.version.__version__}"' in _mypy_version()  # the file itself, read without importing mypy
+    monkeypatch.setattr("importlib.util.find_spec", lambda name, package=None: None)
+    with pytest.raises(CompileError, match=r"needs mypyc, which comes with mypy: pip install 'formation\[compiled\]'"):
+        _mypy_version()
 
 
 @pytest.mark.process

@@ -122,9 +122,12 @@ def _scenario_path(args: argparse.Namespace, installed: str | None = None) -> st
     from formation.deploy.scenario import SCENARIO_DIR, bundled, bundled_names
 
     name = args.scenario if args.scenario is not None else "column"
-    if not Path(name).exists() and name in bundled_names():
-        shipped = Path(installed, SCENARIO_DIR, f"{name}.toml") if installed else None
-        return str(shipped if shipped is not None and shipped.is_file() else bundled(name))
+    if not Path(name).exists():
+        names = bundled_names()
+        if name in names:
+            shipped = Path(installed, SCENARIO_DIR, f"{name}.toml") if installed else None
+            return str(shipped if shipped is not None and shipped.is_file() else bundled(name))
+        raise ScenarioError(name, "<file>", f"no such file, nor a bundled scenario ({', '.join(names)})")
     return str(name)
 
 
@@ -263,6 +266,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     failures = launch.failed_children()
     if failures:
         print(f"formation: error: process failed: {', '.join(failures)}", file=sys.stderr)
+    elif doc is None and not STOP:
+        print(f"formation: error: {out}: the log holds no ground truth (world/truth): no summary", file=sys.stderr)
     if launch.monitor_error:
         print(f"formation: error: the launcher could not watch the run: {launch.monitor_error}", file=sys.stderr)
     if STOP:
@@ -337,7 +342,8 @@ def _cmd_world(args: argparse.Namespace) -> int:
     _require_engine(args, "the world")
     scenario = load_scenario(_scenario_path(args), args.set or (), None, args.fault or ())
     # Process faults of the scenario file are the launcher's; given here by flag they could do nothing.
-    refuse_process_faults(scenario.faults[len(scenario.faults) - len(args.fault or ()) :], "world")
+    given = scenario.faults[len(scenario.faults) - len(args.fault or ()) :]
+    refuse_process_faults(given, "world", "takes channel faults only (the launcher acts on the processes)")
     options = WorldOptions(
         ZenohOptions.from_args(args, "world"),
         args.clock,
@@ -444,6 +450,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     from formation.analysis.log import read_run
     from formation.analysis.report import scenario_from_log, trajectory
 
+    if args.until is not None and not (math.isfinite(args.until) and args.until >= 0.0):
+        raise ScenarioError("--until", "T", f"must be a time >= 0 (s), got {args.until:g}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = []
@@ -591,8 +599,8 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
         spacing = min(math.dist(p, q) for i, p in enumerate(points) for q in points[i + 1 :])
     if spacing is None:
         raise ScenarioError("--spacing", "S", f"is needed with --shape {shape}")
-    if not spacing > 0:
-        raise ScenarioError("--spacing", "S", f"must be > 0, got {spacing:g}")
+    if not (math.isfinite(spacing) and spacing > 0):
+        raise ScenarioError("--spacing", "S", f"must be finite and > 0, got {spacing:g}")
     v_max, omega_max = args.limits if args.limits else (None, 1.0)
     if v_max is None and not args.lead_speed > 0:
         raise ScenarioError(

@@ -378,7 +378,8 @@ class Monitor(threading.Thread):
 
 
 def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tuple[int, dict[str, Any] | None]:
-    """Run everything to the end; returns the exit code and the summary (None if there is no log)."""
+    """Run everything to the end; returns the exit code and the summary (None if the log holds no ground truth,
+    which is a failure: exit 1)."""
     monitor = None
     try:
         launch.start()
@@ -402,4 +403,4 @@ def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tup
             summary = summary_from_log(launch.scenario, log, window)
     if STOP:
         return 130, summary
-    return (1 if launch.failed_children() or not finished else 0), summary
+    return (1 if launch.failed_children() or not finished or summary is None else 0), summary

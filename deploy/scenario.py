@@ -27,6 +27,7 @@ from formation.protocol.errors import ScenarioError
 from formation.protocol.keys import ID_PATTERN, ID_RULE
 from formation.protocol.spatial import pairs_within, unlinked
 from formation.protocol.tables import Table, describe_value, parse_value
+from formation.protocol.wire import MAX_COORD
 from formation.world.faults import Fault, fault_table, parse_plan
 from formation.world.model import ChannelParams, Perturbation, WorldConfig, WorldParams
 
@@ -163,6 +164,10 @@ class Scenario:
 # Reading and overriding
 
 
+ARRAYS_OF_TABLES = ("robots", "faults", "channel.perturbation")
+"""The keys whose entries an override addresses by id or robot: it can edit an entry, not make one."""
+
+
 def apply_override(doc: dict[str, Any], source: str, assignment: str) -> None:
     """Apply KEY=VALUE to the raw document; list tables are addressed by id or robot (robots.F1.offset)."""
     if "=" not in assignment:
@@ -180,6 +185,9 @@ def apply_override(doc: dict[str, Any], source: str, assignment: str) -> None:
                 raise ScenarioError(source, key, f"no entry with id {part!r}")
             node = match[0]
         elif isinstance(node, dict):
+            if part not in node and key in ARRAYS_OF_TABLES and depth + 2 < len(parts):
+                missing = f"no entry with id {parts[depth + 1]!r} (the scenario has no [[{key}]])"
+                raise ScenarioError(source, key, missing)
             node = node.setdefault(part, {})
         else:
             raise ScenarioError(source, key, "is not a table")
@@ -229,7 +237,7 @@ def scenario_from_text(
         for robot in doc.get("robots", []):
             if isinstance(robot, dict) and robot.get("role") == "follower":
                 robot["controller"] = controller
-    return scenario_from_document(doc, source, name, check_formation)
+    return scenario_from_document(doc, source, name, check_formation, tuple(faults))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -291,7 +299,10 @@ def _supervisor(t: Table, body: Body) -> SupervisorParams:
     return params
 
 
-def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_formation: bool = True) -> Scenario:
+def scenario_from_document(
+    doc: dict[str, Any], source: str, name: str, check_formation: bool = True, flagged: Sequence[str] = ()
+) -> Scenario:
+    """The validated scenario of a parsed document; `flagged`: the --fault specs its last faults came from."""
     top = Table(source, "", doc)
     run_t = top.table("run")
     run = RunParams(
@@ -388,6 +399,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
     limits_t.finish()
 
     robots = _robots(top, source)
+    _within_wire(robots, run.duration, source)
     _no_overlap(robots, body, source)
     if check_formation:
         _formation_is_safe(robots, body, source)
@@ -428,7 +440,7 @@ def scenario_from_document(doc: dict[str, Any], source: str, name: str, check_fo
         t.finish()
     chan.finish()
 
-    faults = parse_plan(top.raw("faults", []), source, ids)
+    faults = parse_plan(top.raw("faults", []), source, ids, flagged=flagged)
     top.finish()
     channel_faults = tuple(f for f in faults if f.is_channel)
     channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations), delay, loss, channel_faults)
@@ -508,6 +520,21 @@ def _robots(top: Table, source: str) -> tuple[RobotSpec, ...]:
             f"the leader must have the highest priority (lowest number); {lowest.id!r} has {lowest.priority}",
         )
     return tuple(robots)
+
+
+def _within_wire(robots: Sequence[RobotSpec], duration: float, source: str) -> None:
+    """Every position the run can reach must fit the wire format (protocol.wire.MAX_COORD), or the robots drop
+    every observation as invalid: the farthest start, plus the farthest slot, plus the leader's path."""
+    leader = next(r for r in robots if r.role == "leader")
+    start = max(abs(c) for r in robots for c in r.pose[:2])
+    slot = max((math.hypot(*r.offset) for r in robots if r.role == "follower"), default=0.0)
+    reach = start + slot + math.hypot(*leader.velocity) * duration
+    if reach > MAX_COORD:
+        raise ScenarioError(
+            source, "robots",
+            f"the run reaches {reach:.3g} m from the origin (farthest start {start:.3g} m, slot {slot:.3g} m, the "
+            f"leader's path {reach - start - slot:.3g} m), beyond the {MAX_COORD:g} m every message can carry",
+        )  # fmt: skip
 
 
 def _no_overlap(robots: Sequence[RobotSpec], body: Body, source: str) -> None:

@@ -280,21 +280,28 @@ def parse_fault_text(spec: str, source: str, ids: Collection[str]) -> Fault:
     return parse_fault(Table(source, table["kind"], table), ids)
 
 
-def parse_plan(raw: Any, source: str, ids: Collection[str], prefix: str = "faults") -> tuple[Fault, ...]:
-    """The [[faults]] array of a scenario."""
+def parse_plan(
+    raw: Any, source: str, ids: Collection[str], prefix: str = "faults", flagged: Sequence[str] = ()
+) -> tuple[Fault, ...]:
+    """The [[faults]] array of a scenario. Its last entries may be `flagged`, the --fault specs they were made from:
+    their problems are named by the flag (`--fault: loss.p`), not by a place in a file that does not hold them."""
     if not isinstance(raw, list):
         raise ScenarioError(source, prefix, f"must be an array of tables, got {describe_value(raw)}")
-    return tuple(parse_fault(Table(source, f"{prefix}[{i}]", entry), ids) for i, entry in enumerate(raw))
+    written = len(raw) - len(flagged)
+    return (
+        *(parse_fault(Table(source, f"{prefix}[{i}]", entry), ids) for i, entry in enumerate(raw[:written])),
+        *(parse_fault_text(spec, "--fault", ids) for spec in flagged),
+    )
 
 
-def refuse_process_faults(faults: Sequence[Fault], command: str) -> None:
+def refuse_process_faults(faults: Sequence[Fault], command: str, why: str = "runs in one process") -> None:
     """Process faults need real processes: an in-process run would silently ignore them."""
     for i, fault in enumerate(faults):
         if not fault.is_channel:
             raise ScenarioError(
                 command,
                 f"faults[{i}].kind",
-                f"{fault.kind} is a process fault, carried out only by `formation run`; {command} runs in one process",
+                f"{fault.kind} is a process fault, carried out only by `formation run`; {command} {why}",
             )
 
 

@@ -35,7 +35,7 @@ def test_a_negative_sweep_seed_is_one_line_and_exit_2(capsys: pytest.CaptureFixt
     assert capsys.readouterr().err == "formation: error: --seed: SEED: must be >= 0, got -1\n"
 
 
-@pytest.mark.parametrize("command", [["agent", "--id", "F9"], ["world", "--fault", "crash robot=F9 at=1"]])
+@pytest.mark.parametrize("command", [["agent", "--id", "F9"], ["world", "--set", "robots.F9.pose=[0,0,0]"]])
 def test_the_processes_take_a_bundled_scenario_by_name(capsys: pytest.CaptureFixture[str], command: list[str]) -> None:
     """As simulate and run do: the name is the installation's file (here refused for a robot it lacks, before Zenoh)."""
     assert main([*command, "--scenario", "column"]) == 2
@@ -43,8 +43,23 @@ def test_the_processes_take_a_bundled_scenario_by_name(capsys: pytest.CaptureFix
 
 
 def test_a_run_too_long_to_hold_is_refused_before_it_starts(capsys: pytest.CaptureFixture[str]) -> None:
-    """1e9 s of the column is 3e11 robot-ticks: refused at once, the window checked without an array of them all."""
-    assert main(["simulate", "--set", "run.duration=1e9", "--window", "300", "400", "--engine", "python"]) == 2
+    """1e8 s of the column is 3e10 robot-ticks: refused at once, the window checked without an array of them all."""
+    assert main(["simulate", "--set", "run.duration=1e8", "--window", "300", "400", "--engine", "python"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"formation: error: {bundled('column')}: run.duration: 1e+09 s at dt = 0.01 s is 3e+11 ")
+    assert err.startswith(f"formation: error: {bundled('column')}: run.duration: 1e+08 s at dt = 0.01 s is 3e+10 ")
     assert "robot-ticks, whose ground truth (about 600 B each) would not fit in this machine" in err, err
+
+
+def test_a_scenario_neither_a_file_nor_bundled_names_the_bundled_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["simulate", "colum"]) == 2
+    bundled_ones = "column, grid100, grid9, line, robustness, wedge30"
+    assert (
+        capsys.readouterr().err
+        == f"formation: error: colum: <file>: no such file, nor a bundled scenario ({bundled_ones})\n"
+    )
+
+
+@pytest.mark.parametrize("until", ["-5", "nan", "inf"])
+def test_plot_refuses_an_until_that_is_no_time_of_a_run(capsys: pytest.CaptureFixture[str], until: str) -> None:
+    assert main(["plot", "never-read.mcap", "--out", "never-made", "--until", until]) == 2
+    assert capsys.readouterr().err == f"formation: error: --until: T: must be a time >= 0 (s), got {float(until):g}\n"

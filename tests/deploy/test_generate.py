@@ -268,6 +268,7 @@ def test_a_formation_with_a_slot_ahead_of_the_leader_forms() -> None:
         (["--slot", "10", "15", "--slot", "10", "15"], "--slot", "given twice"),
         (["--slot", "10", "15", "--range", "nan"], "--range", "must be > 0"),
         (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--seed", "-1"], "--seed", "must be >= 0, got -1"),
+        (["--shape", "wedge", "--spacing", "inf", "--robots", "3"], "--spacing", "must be finite and > 0, got inf"),
         (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--limits", "0", "1"], "--limits", "V > 0 and W > 0"),
         (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--dt", "0"], "--dt", "must be finite and > 0"),
         (["--shape", "wedge", "--spacing", "9", "--robots", "3", "--duration", "inf"], "--duration", "finite and > 0"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,7 @@ import pytest
 from formation.deploy.scenario import bundled, bundled_names, load_scenario, scenario_from_text
 from formation.protocol.body import Body
 from formation.protocol.errors import ScenarioError
+from formation.world.faults import fault_table
 from tests.conftest import Cli
 
 COLUMN = bundled("column").read_text()
@@ -136,6 +138,9 @@ def test_bad_override_and_bad_toml(tmp_path: Path) -> None:
         load_scenario(bundled("column"), ["run.duration=abc"])
     with pytest.raises(ScenarioError, match=r"robots\.F9: no entry with id"):
         load_scenario(bundled("column"), ["robots.F9.pose=[0,0,0]"])
+    # An entry of an array the file lacks is not made up: said so, not "must be an array of tables, got table".
+    with pytest.raises(ScenarioError, match=r"channel\.perturbation: no entry with id 'F1' \(the scenario has no "):
+        load_scenario(bundled("column"), ["channel.perturbation.F1.amplitude=[0.5,0.5,0]"])
     with pytest.raises(ScenarioError, match="invalid TOML"):
         load_scenario(write_case(tmp_path, "[run\nduration = 1"))
     with pytest.raises(ScenarioError, match="no such file"):
@@ -226,22 +231,32 @@ at = 50.0
 @pytest.mark.parametrize(
     ("spec", "key", "problem"),
     [
-        ("teleport", "faults[0].kind", "must be one of"),
-        ("loss p=1.5", "faults[0].p", "must be <= 1"),
-        ("loss", "faults[0].p", "is required"),
-        ("latency delay=0.1 p=0.2", "faults[0].p", "is not a key of a latency fault"),
-        ("crash at=3", "faults[0].robot", "needs the robot"),
-        ("crash robot=F9", "faults[0].robot", "no robot with id 'F9'"),
-        ("loss p=0.1 link=F1+F2", "faults[0].link", "must be 'A-B'"),
-        ("loss p=0.1 at=5 until=4", "faults[0].until", "must be later than at"),
-        ("freeze robot=F1", "faults[0].for", "is required"),
+        ("teleport", "teleport.kind", "must be one of"),
+        ("loss p=1.5", "loss.p", "must be <= 1"),
+        ("loss", "loss.p", "is required"),
+        ("latency delay=0.1 p=0.2", "latency.p", "is not a key of a latency fault"),
+        ("crash at=3", "crash.robot", "needs the robot"),
+        ("crash robot=F9", "crash.robot", "no robot with id 'F9'"),
+        ("loss p=0.1 link=F1+F2", "loss.link", "must be 'A-B'"),
+        ("loss p=0.1 at=5 until=4", "loss.until", "must be later than at"),
+        ("freeze robot=F1", "freeze.for", "is required"),
         ("loss p", "loss.p", "expected key=value"),
     ],
 )
-def test_bad_faults_name_the_key(spec: str, key: str, problem: str) -> None:
+def test_bad_faults_name_the_key(tmp_path: Path, spec: str, key: str, problem: str) -> None:
+    """Given by flag, a fault is named by the flag; written in the file, by its place there."""
     with pytest.raises(ScenarioError) as info:
-        load_scenario(bundled("column"), faults=[spec])
-    assert info.value.key == key and problem in info.value.problem
+        load_scenario(bundled("column"), faults=["loss p=0.1", spec])
+    assert (info.value.source, info.value.key) == ("--fault", key) and problem in info.value.problem
+    if spec == "loss p":
+        return  # not a table: only the flag's syntax has this problem
+    written = tmp_path / "faulty.toml"
+    table = "\n".join(f"{k} = {json.dumps(v)}" for k, v in fault_table(spec).items())
+    written.write_text(bundled("column").read_text() + f'\n[[faults]]\nkind = "loss"\np = 0.1\n\n[[faults]]\n{table}\n')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(written, faults=["loss p=0.2"])
+    assert (info.value.source, info.value.key) == (str(written), "faults[1]." + key.split(".", 1)[1])
+    assert problem in info.value.problem
 
 
 def test_robots_that_start_overlapping_are_rejected_with_the_pair_and_distance() -> None:
@@ -349,3 +364,18 @@ def test_slots_unsafe_in_formation_are_rejected_with_the_pair_and_distance() -> 
     with pytest.raises(ScenarioError):
         load_scenario(bundled("column"), ["robots.F2.offset=[0.0, 8.0]"])
     load_scenario(bundled("column"), ["robots.F2.offset=[0.0, 8.001]"])
+
+
+@pytest.mark.parametrize(
+    ("overrides", "reach"),
+    [
+        (["robots.F1.offset=[0.0, 2e9]"], "2e+09 m from the origin (farthest start 100 m, slot 2e+09 m"),
+        (["robots.R.pose=[999999999.0, 0.0, 0.0]"], "1e+09 m from the origin (farthest start 1e+09 m, slot 30 m"),
+        (["robots.R.velocity=[1e7, 0.0]"], "the leader's path 2e+09 m"),
+    ],
+)
+def test_a_run_that_would_leave_what_a_message_can_carry_is_refused(overrides: list[str], reach: str) -> None:
+    """Past protocol.wire.MAX_COORD every robot would drop every observation as invalid, and the run record nothing."""
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), overrides)
+    assert info.value.key == "robots" and reach in info.value.problem and "beyond the 1e+09 m" in info.value.problem

@@ -126,8 +126,8 @@ def test_bad_input_is_refused_before_any_trial(tmp_path: Path) -> None:
         sweep(str(crash), [], 1, SHORT, executor=local_executor(1))
     with pytest.raises(ScenarioError, match=r"no such file"):
         sweep(str(tmp_path / "missing.toml"), [], 1, SHORT, executor=local_executor(1))
-    with pytest.raises(ScenarioError, match=r"run.duration: 1e\+09 s .* would not fit in this machine's"):
-        sweep(str(bundled("column")), [], 1, ["run.duration=1e9"], executor=local_executor(1))
+    with pytest.raises(ScenarioError, match=r"run.duration: 1e\+08 s .* would not fit in this machine's"):
+        sweep(str(bundled("column")), [], 1, ["run.duration=1e8"], executor=local_executor(1))
 
 
 def _workers(pid: int) -> list[int]:

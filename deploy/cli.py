@@ -389,7 +389,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
         body = load_scenario(path, args.set or (), args.controller, args.fault or ()).body
         text = Path(path).read_bytes()
     metadata = run_metadata(
-        path, list(args.set or ()), args.controller, fleet=args.fleet, clock=args.clock,
+        path, list(args.set or ()), args.controller, fleet=args.fleet, clock=args.clock or "",
         faults=args.fault or (),
     )  # fmt: skip
     return run_recorder(RecordConfig(Path(args.out), text, metadata, body), ZenohOptions.from_args(args, "recorder"))
@@ -745,7 +745,7 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         action="append",
         choices=SERVICES,
         metavar="SERVICE",
-        help="wait for this service (recorder) to be up before starting",
+        help=f"wait for this service ({' or '.join(SERVICES)}) to be up before starting (repeatable)",
     )
     start.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the others (30)")
     zenoh = parent()
@@ -950,7 +950,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec = command("record", "record every sample of the fleet to MCAP", "edits", "controller", "faults", "zenoh")
     rec.add_argument("--out", required=True, metavar="FILE.mcap", help="log file to write")
     rec.add_argument("--scenario", help="scenario file (or bundled scenario's name) to attach to the log")
-    rec.add_argument("--clock", choices=("", *CLOCKS), default="", help="the world's clock, noted in the metadata")
+    rec.add_argument("--clock", choices=CLOCKS, help="the world's clock, noted in the metadata")
     rec.set_defaults(handler=_cmd_record, interruptible=False)
 
     rtr = command("router", "a zenoh router: the hub the other processes connect to", "zenoh")

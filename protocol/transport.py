@@ -50,7 +50,7 @@ for 5 s, longer than the world's 2 s command timeout, so every robot was failed 
 def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
     """The flags zenoh-python's own examples take, plus the fleet name."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--mode", choices=MODES, default="peer", help="zenoh mode (peer)")
+    group.add_argument("--mode", choices=MODES, default="peer", help="zenoh mode (%(default)s)")
     group.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to")
     group.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on")
     group.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (flags override it)")

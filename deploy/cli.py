@@ -692,7 +692,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         chosen = args.engine or ("compiled" if workers_build is not None else engine())
         executor = local_executor(args.workers, workers_build)
     started = time.perf_counter()  # after the build: wall_time is the sweep's own
-    doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, chosen)
+    doc = sweep(path, axes, args.trials, args.set or (), args.seed, executor, chosen, args.fault or ())
     doc["wall_time"] = time.perf_counter() - started
     png = heatmap(doc, axes, Path(args.out)) if axes else None
     if args.json:
@@ -869,8 +869,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.set_defaults(handler=_cmd_compile)
 
     swp = command(
-        "sweep", "contact-free and converged rates from random starts, over a grid of faults", "scenario", "edits"
-    )
+        "sweep", "contact-free and converged rates from random starts, over a grid of faults",
+        "scenario", "edits", "faults",
+    )  # fmt: skip
     swp.add_argument("--vary", action="append", metavar="KIND.KEY=V1,V2,...", help="a grid axis (at most two)")
     swp.add_argument("--trials", type=int, default=20, help="random starts per grid point (20)")
     swp.add_argument("--seed", type=int, default=0, help="seed of the starts and of the runs (0)")

@@ -208,10 +208,11 @@ def sweep(
     seed: int = 0,
     executor: Executor | None = None,
     engine: str = "python",
+    faults: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Rates per grid point (one point, the scenario itself, without axes). Bad input (the file, an override, a
-    process fault, an axis given twice, a value its fault refuses such as loss.p=2) is refused here, before any
-    trial, rather than in a worker."""
+    """Rates per grid point (one point, the scenario itself, without axes), each with the channel `faults` (--fault
+    specs) added to every trial. Bad input (the file, an override, a process fault, an axis given twice, a value its
+    fault refuses such as loss.p=2) is refused here, before any trial, rather than in a worker."""
     from formation.deploy.scenario import load_scenario
     from formation.deploy.simulate import refuse_beyond_memory
 
@@ -219,15 +220,16 @@ def sweep(
     for label in labels:
         if labels.count(label) > 1:  # the second would silently replace the first in every grid point's fault
             raise ScenarioError("--vary", label, "is given twice: give one axis per key, with all its values")
-    scenario = load_scenario(path, overrides)
+    scenario = load_scenario(path, overrides, faults=faults)
     refuse_process_faults(scenario.faults, "sweep")
     refuse_beyond_memory(scenario)  # each trial holds its ground truth in its worker: said before any starts
     text = Path(path).read_text(encoding="utf-8")
     points = list(itertools.product(*(a.values for a in axes)))
-    plans = [tuple(_faults(axes, point)) for point in points]
-    for plan in plans:
+    varied = [tuple(_faults(axes, point)) for point in points]
+    for plan in varied:
         for spec in plan:
             parse_fault_text(spec, "--vary", scenario.ids)
+    plans = [(*faults, *plan) for plan in varied]
     jobs = [Job(text, path, tuple(overrides), plan, seed, k, engine) for plan in plans for k in range(trials)]
     progress = Progress("sweep", len(jobs))
     results: list[tuple[bool, bool, float]] = []

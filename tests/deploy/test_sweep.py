@@ -76,6 +76,23 @@ def test_a_grid_point_at_zero_is_the_baseline_run() -> None:
     assert grid["rows"][0]["min_separation"] == base["rows"][0]["min_separation"]
 
 
+def test_a_fault_given_by_flag_joins_every_grid_point_as_if_written_in_the_file(tmp_path: Path) -> None:
+    written = tmp_path / "lossy.toml"
+    written.write_text(bundled("column").read_text() + '\n[[faults]]\nkind = "loss"\np = 0.6\n')
+    axis = [parse_axis("latency.delay=0,0.3")]
+    flagged = sweep(str(bundled("column")), axis, 2, SHORT, seed=2, executor=local_executor(1), faults=["loss p=0.6"])
+    filed = sweep(str(written), axis, 2, SHORT, seed=2, executor=local_executor(1))
+    assert [r["faults"] for r in flagged["rows"]] == [
+        ["loss p=0.6", "latency delay=0"],
+        ["loss p=0.6", "latency delay=0.3"],
+    ]
+    assert [r["min_separation"] for r in flagged["rows"]] == [r["min_separation"] for r in filed["rows"]]
+    baseline = sweep(str(bundled("column")), axis, 2, SHORT, seed=2, executor=local_executor(1))
+    assert [r["min_separation"] for r in baseline["rows"]] != [r["min_separation"] for r in filed["rows"]]
+    with pytest.raises(ScenarioError, match=r"sweep: faults\[0\].kind: crash is a process fault"):
+        sweep(str(bundled("column")), [], 1, SHORT, executor=local_executor(1), faults=["crash robot=F1 at=1"])
+
+
 @pytest.mark.process
 def test_a_dask_cluster_gives_the_local_table(fleet: Fleet) -> None:
     pytest.importorskip("distributed")

@@ -153,7 +153,8 @@ def test_recorder_loss_loses_at_most_1_s_and_segments_read_as_one_run(fleet: Fle
     assert whole.segments == 2 and (tmp_path / "run.1.mcap").exists()
     rate = truth_rate(tmp_path / "run.mcap")
     missing = 6000 - len(whole.truths)
-    assert 0 < missing <= rate * 1.0, f"{missing} ticks lost at {rate:.0f} ticks/s"
+    # None lost is possible: a kill right after a flush, while the world waited for the recorder (once, loaded).
+    assert 0 <= missing <= rate * 1.0, f"{missing} ticks lost at {rate:.0f} ticks/s"
     assert doc["ticks"] == len(whole.truths)
     verified = cli("verify", str(log))
     assert verified.returncode == 0, verified.stderr

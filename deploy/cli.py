@@ -151,23 +151,31 @@ SWITCHED = "FORMATION_SWITCHED_ENGINE"
 value is the folder of the installation's formation.deploy, whose bundled scenarios the command names."""
 
 
-def _on_engine(wanted: str | None, who: str, argv: Sequence[str]) -> str | None:
+def _on_engine(wanted: str | None, who: str, argv: Sequence[str] | None) -> str | None:
     """Make this process run the wanted engine: asked for the compiled one while interpreted, it runs the same
     command (`argv`) again on the build (built now if the cache lacks it; `_rerun_from`), once; otherwise it must be
     running it already. Asked for none, it runs compiled if this version's build is cached (`cached_build`),
-    interpreted if not: the two give the same numbers, so only the speed depends on the cache. Returns the
-    installation's formation.deploy folder if this process was restarted on a build, else None."""
+    interpreted if not: the two give the same numbers, so only the speed depends on the cache. Called as
+    `main(argv)` (argv None here), it never switches: the caller's modules stay. Returns the installation's
+    formation.deploy folder if this process was run again on a build, else None."""
     import os
 
     from formation.deploy.compiled import build_for, require_engine
 
     installed = os.environ.get(SWITCHED)
-    target = None if installed is not None else build_for(wanted)
-    if target is not None:
+    # Only the program itself switches: a caller's main(argv) keeps its own modules, and runs the engine it has.
+    target = None if installed is not None or argv is None else build_for(wanted)
+    if target is not None and argv is not None:
         sys.exit(_rerun_from(target, argv))
     if wanted is None and installed is None:
         return None  # the default: compiled already, or interpreted with no build cached
-    hint = "its build did not load compiled" if wanted != "python" else "PYTHONPATH holds a compiled build"
+    hint = (
+        "called as main(argv), it runs the engine its caller imported"
+        if argv is None
+        else "its build did not load compiled"
+        if wanted != "python"
+        else "PYTHONPATH holds a compiled build"
+    )
     require_engine(wanted or "compiled", who, hint)
     os.environ.pop(SWITCHED, None)  # done: nothing this process starts inherits it
     return installed or None
@@ -977,12 +985,12 @@ def _early_build(words: Sequence[str]) -> Path | None:
 def main(argv: Sequence[str] | None = None) -> int:
     STOP.install()
     words = list(sys.argv[1:] if argv is None else argv)
-    early = _early_build(words)
+    early = _early_build(words) if argv is None else None  # a caller's main(argv) never switches: `_on_engine`
     if early is not None:
         return _rerun_from(early, words)
     parser = build_parser()
     args = parser.parse_args(argv)
-    args.argv = words  # what a command run again on a build runs
+    args.argv = words if argv is None else None  # what a command run again on a build runs; None: called, stays
     # Started by `formation run`: end with it. The recorder is asked to finish its file, the rest just stop.
     follow_parent(signal.SIGTERM if args.command == "record" else signal.SIGKILL)
     try:

@@ -63,3 +63,19 @@ def test_a_scenario_neither_a_file_nor_bundled_names_the_bundled_ones(capsys: py
 def test_plot_refuses_an_until_that_is_no_time_of_a_run(capsys: pytest.CaptureFixture[str], until: str) -> None:
     assert main(["plot", "never-read.mcap", "--out", "never-made", "--until", until]) == 2
     assert capsys.readouterr().err == f"formation: error: --until: T: must be a time >= 0 (s), got {float(until):g}\n"
+
+
+def test_main_called_with_argv_never_swaps_its_callers_modules_for_a_build(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With a build cached, the program runs itself again on it; a caller's main(argv) (this test) must not."""
+    import sys
+
+    import formation.deploy.cli as cli
+
+    monkeypatch.setattr("formation.deploy.compiled.build_for", lambda wanted: tmp_path)  # "a build is cached"
+    assert main(["simulate", "--set", "run.duration=0.5", "--json"]) == 0
+    assert sys.modules["formation.deploy.cli"] is cli and str(tmp_path) not in sys.path
+    capsys.readouterr()
+    assert main(["simulate", "--set", "run.duration=0.5", "--engine", "compiled"]) == 1
+    assert "called as main(argv), it runs the engine its caller imported" in capsys.readouterr().err

@@ -305,9 +305,10 @@ def controller_label(scenario: Scenario) -> str:
 
 
 def summary_document(
-    scenario: Scenario, traj: Trajectory, wall_time: float, window: tuple[float, float] | None = None
+    scenario: Scenario, traj: Trajectory, wall_time: float | None, window: tuple[float, float] | None = None
 ) -> dict[str, Any]:
-    """The summary of a run, as `formation simulate`, `run` and `analyze` print it."""
+    """The summary of a run, as `formation simulate`, `run` and `analyze` print it; wall_time None: not known (a log
+    cut short before the world's stats)."""
     doc: dict[str, Any] = {
         "scenario": scenario.name,
         "duration": scenario.run.duration,

@@ -127,7 +127,7 @@ def summary_from_log(
     stats = log.stats or {}
     traj = traj if traj is not None else trajectory(log, scenario)
     wall_time: Any = stats.get("wall_time")
-    doc = summary_document(scenario, traj, float(wall_time) if _is_number(wall_time) else 0.0, window)
+    doc = summary_document(scenario, traj, float(wall_time) if _is_number(wall_time) else None, window)
     if stats.get("clock") in ("lockstep", "realtime"):
         doc["latency"] = _read_spread(stats, "latency", ("p50", "p99")) or {"p50": None, "p99": None}
         for name in ("missed_ticks", "missed_on_time", "missed_answered_late", "overruns", "late_commands"):

@@ -62,7 +62,8 @@ def format_summary(doc: dict[str, Any]) -> str:
     cut = f"{simulated:.6g} of " if not math.isclose(simulated, doc["duration"]) else ""  # an interrupted run's log
     lines = [
         f"scenario {doc['scenario']}  controller {doc['controller']}  {cut}{doc['duration']:g} s simulated "
-        f"in {doc['ticks']} ticks of {doc['dt']:g} s, {doc['wall_time']:.2f} s wall",
+        f"in {doc['ticks']} ticks of {doc['dt']:g} s, "
+        + ("wall time not in the log" if doc["wall_time"] is None else f"{doc['wall_time']:.2f} s wall"),
         f"min separation {separation}  contacts {doc['contacts']}  unsafe {doc['unsafe_time']:.2f} s  "
         f"converged {'yes' if doc['converged'] else 'NO'}",
         "",

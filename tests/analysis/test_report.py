@@ -171,6 +171,11 @@ def test_a_truncated_log_is_analysed_and_repaired(logs: dict[str, object], tmp_p
     assert "warning: unfinished log" in done.stderr
     doc = json.loads(done.stdout)
     assert not doc["log"]["complete"] and 0 < doc["ticks"] < TICKS
+    assert doc["wall_time"] is None  # the world's stats come at the end: not in a cut log, and not made up as 0
+    table = cli("analyze", str(cut)).stdout.splitlines()[0]
+    assert table.endswith(
+        f"of {doc['duration']:g} s simulated in {doc['ticks']} ticks of 0.01 s, wall time not in the log"
+    )
     fixed = tmp_path / "fixed.mcap"
     assert cli("repair", str(cut), "-o", str(fixed)).returncode == 0
     log = read_run(fixed)

@@ -440,7 +440,9 @@ def scenario_from_document(
         t.finish()
     chan.finish()
 
-    faults = parse_plan(top.raw("faults", []), source, ids, flagged=flagged)
+    # A log's copy is read without the run-end rule too: a run recorded before it stays readable.
+    ending = (run.dt, run.ticks) if check_formation else None
+    faults = parse_plan(top.raw("faults", []), source, ids, flagged=flagged, run=ending)
     top.finish()
     channel_faults = tuple(f for f in faults if f.is_channel)
     channel = ChannelParams(comm_range, own_sigma, neighbour_sigma, tuple(perturbations), delay, loss, channel_faults)

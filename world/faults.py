@@ -53,6 +53,10 @@ class Fault:
     def active(self, t: float) -> bool:
         return self.at <= t < self.until
 
+    def first_tick(self, dt: float) -> int:
+        """The first tick the fault acts on: a channel fault's first tick at or after `at`, a process fault's due one."""
+        return math.ceil(self.at / dt - 1e-9) if self.is_channel else self.due_tick(dt)
+
     def due_tick(self, dt: float) -> int:
         """The first tick at or after `at`, and not before tick 1 (a fault acts on a fleet that has started): where a
         lockstep world holds until the launcher has carried the fault out."""
@@ -276,22 +280,37 @@ def parse_fault(t: Table, ids: Collection[str]) -> Fault:
 
 def parse_fault_text(spec: str, source: str, ids: Collection[str]) -> Fault:
     """One fault in the --fault syntax, validated; its problems are named `source: KIND.KEY`."""
+    return parse_fault(_text_table(spec, source), ids)
+
+
+def _text_table(spec: str, source: str) -> Table:
     table = fault_table(spec, source)
-    return parse_fault(Table(source, table["kind"], table), ids)
+    return Table(source, table["kind"], table)
 
 
 def parse_plan(
-    raw: Any, source: str, ids: Collection[str], prefix: str = "faults", flagged: Sequence[str] = ()
+    raw: Any,
+    source: str,
+    ids: Collection[str],
+    prefix: str = "faults",
+    flagged: Sequence[str] = (),
+    run: tuple[float, int] | None = None,
 ) -> tuple[Fault, ...]:
     """The [[faults]] array of a scenario. Its last entries may be `flagged`, the --fault specs they were made from:
-    their problems are named by the flag (`--fault: loss.p`), not by a place in a file that does not hold them."""
+    their problems are named by the flag (`--fault: loss.p`), not by a place in a file that does not hold them.
+    With the `run` (dt, ticks), a fault whose first tick is past the run's last is refused: it would never act."""
     if not isinstance(raw, list):
         raise ScenarioError(source, prefix, f"must be an array of tables, got {describe_value(raw)}")
     written = len(raw) - len(flagged)
-    return (
-        *(parse_fault(Table(source, f"{prefix}[{i}]", entry), ids) for i, entry in enumerate(raw[:written])),
-        *(parse_fault_text(spec, "--fault", ids) for spec in flagged),
-    )
+    tables = [Table(source, f"{prefix}[{i}]", entry) for i, entry in enumerate(raw[:written])]
+    faults = []
+    for t in [*tables, *(_text_table(spec, "--fault") for spec in flagged)]:
+        fault = parse_fault(t, ids)
+        if run is not None and fault.first_tick(run[0]) >= run[1]:
+            last = (run[1] - 1) * run[0]
+            raise t.fail("at", f"{fault.at:g} s is after the run's last tick ({last:g} s): the fault would never act")
+        faults.append(fault)
+    return tuple(faults)
 
 
 def refuse_process_faults(faults: Sequence[Fault], command: str, why: str = "runs in one process") -> None:

@@ -379,3 +379,25 @@ def test_a_run_that_would_leave_what_a_message_can_carry_is_refused(overrides: l
     with pytest.raises(ScenarioError) as info:
         load_scenario(bundled("column"), overrides)
     assert info.value.key == "robots" and reach in info.value.problem and "beyond the 1e+09 m" in info.value.problem
+
+
+@pytest.mark.parametrize(
+    ("spec", "refused"), [("crash robot=F1 at=5", True), ("loss p=0.5 at=4.995", True), ("loss p=0.5 at=4.99", False)]
+)
+def test_a_fault_that_would_act_after_the_run_s_last_tick_is_refused(tmp_path: Path, spec: str, refused: bool) -> None:
+    """An option that would do nothing is refused; the last tick of 5 s at dt = 0.01 is at 4.99 s."""
+    short = ["run.duration=5"]
+    if not refused:
+        assert load_scenario(bundled("column"), short, faults=[spec]).faults[0].at == 4.99
+        return
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(bundled("column"), short, faults=[spec])
+    assert (info.value.source, info.value.key) == ("--fault", f"{spec.split()[0]}.at")
+    assert info.value.problem.endswith("s is after the run's last tick (4.99 s): the fault would never act")
+    written = tmp_path / "late.toml"
+    table = "\n".join(f"{k} = {json.dumps(v)}" for k, v in fault_table(spec).items())
+    written.write_text(bundled("column").read_text() + f"\n[[faults]]\n{table}\n")
+    with pytest.raises(ScenarioError, match=r"faults\[0\]\.at: .* the fault would never act"):
+        load_scenario(written, short)
+    text = written.read_text().replace("duration = 200.0", "duration = 5.0")
+    assert scenario_from_text(text, "log", "late", check_formation=False).faults  # a log's copy stays readable

@@ -54,7 +54,7 @@ class Fault:
         return self.at <= t < self.until
 
     def first_tick(self, dt: float) -> int:
-        """The first tick the fault acts on: a channel fault's first tick at or after `at`, a process fault's due one."""
+        """The first tick the fault acts on: for a channel fault the first at or after `at`, else `due_tick`."""
         return math.ceil(self.at / dt - 1e-9) if self.is_channel else self.due_tick(dt)
 
     def due_tick(self, dt: float) -> int:

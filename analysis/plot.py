@@ -22,7 +22,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.patches import Circle, Patch
 
 from formation.analysis.foxglove import MODE_COLOURS
-from formation.analysis.metrics import Trajectory, pair_blocks, slot_errors
+from formation.analysis.metrics import Trajectory, pair_blocks, slot_errors, window_ticks
 from formation.analysis.progress import Progress
 from formation.protocol.body import Body
 from formation.protocol.messages import MODES
@@ -67,8 +67,7 @@ def errors(runs: list[tuple[str, Trajectory]], window: tuple[float, float] | Non
     styles = ["-", "--", ":"]
     for n, (label, traj) in enumerate(runs):
         t = traj.times
-        lo, hi = window if window is not None else (t[0], t[-1] + traj.dt)
-        sel = (t >= lo - 1e-9) & (t <= hi + 1e-9)
+        sel = window_ticks(t, window) if window is not None else np.ones(len(t), dtype=bool)
         for rid in followers:
             if rid not in traj.offsets:
                 continue

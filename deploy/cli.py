@@ -58,10 +58,12 @@ def format_summary(doc: dict[str, Any]) -> str:
     separation = (
         f"{doc['min_separation']:.3f} m ({'-'.join(pair)} at t = {doc['min_separation_time']:.2f} s)" if pair else "-"
     )
-    simulated = doc["ticks"] * doc["dt"]
-    cut = f"{simulated:.6g} of " if not math.isclose(simulated, doc["duration"]) else ""  # an interrupted run's log
+    from formation.deploy.scenario import RunParams
+
+    cut = doc["ticks"] < RunParams(doc["duration"], doc["dt"], 0).ticks  # an interrupted run's log
+    simulated = f"{doc['ticks'] * doc['dt']:.6g} of " if cut else ""
     lines = [
-        f"scenario {doc['scenario']}  controller {doc['controller']}  {cut}{doc['duration']:g} s simulated "
+        f"scenario {doc['scenario']}  controller {doc['controller']}  {simulated}{doc['duration']:g} s simulated "
         f"in {doc['ticks']} ticks of {doc['dt']:g} s, "
         + ("wall time not in the log" if doc["wall_time"] is None else f"{doc['wall_time']:.2f} s wall"),
         f"min separation {separation}  contacts {doc['contacts']}  unsafe {doc['unsafe_time']:.2f} s  "
@@ -135,13 +137,14 @@ def _scenario_path(args: argparse.Namespace, installed: str | None = None) -> st
 def _cmd_simulate(args: argparse.Namespace) -> int:
     installed = _on_engine(args.engine, "simulate", args.argv)  # before the scenario's imports: may run the build
     from formation.deploy.scenario import load_scenario
-    from formation.deploy.simulate import simulate
+    from formation.deploy.simulate import refuse_beyond_memory, simulate
     from formation.world.faults import refuse_process_faults
 
     path = _scenario_path(args, installed)
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     window = _run_window(args.window, scenario.run.ticks, scenario.run.dt)
     refuse_process_faults(scenario.faults, "simulate")
+    refuse_beyond_memory(scenario)  # before --out's log is made (simulate checks it too)
     result = simulate(scenario) if args.out is None else _simulate_to_log(scenario, path, args)
     _print_summary(result.summary(window), args.json)
     return 0
@@ -171,11 +174,11 @@ def _on_engine(wanted: str | None, who: str, argv: Sequence[str] | None) -> str 
     if wanted is None and installed is None:
         return None  # the default: compiled already, or interpreted with no build cached
     hint = (
-        "called as main(argv), it runs the engine its caller imported"
-        if argv is None
+        "PYTHONPATH holds a compiled build"
+        if wanted == "python"
         else "its build did not load compiled"
-        if wanted != "python"
-        else "PYTHONPATH holds a compiled build"
+        if installed is not None
+        else "called as main(argv), it runs the engine its caller imported"
     )
     require_engine(wanted or "compiled", who, hint)
     os.environ.pop(SWITCHED, None)  # done: nothing this process starts inherits it
@@ -195,6 +198,8 @@ def _rerun_from(build: Path, argv: Sequence[str]) -> int:
     sys.path.insert(0, str(build))
     importlib.invalidate_caches()
     rerun: Any = importlib.import_module("formation.deploy.cli")
+    rerun.STOP.install()  # the build's flag takes the signals from here; one that came during the swap is kept:
+    rerun.STOP.reason = rerun.STOP.reason or STOP.reason
     return int(rerun.main(argv))
 
 
@@ -457,6 +462,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
     from formation.analysis import plot
     from formation.analysis.log import read_run
+    from formation.analysis.metrics import window_ticks
     from formation.analysis.report import scenario_from_log, trajectory
 
     if args.until is not None and not (math.isfinite(args.until) and args.until >= 0.0):
@@ -468,12 +474,16 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         log = read_run(path)
         scenario = scenario_from_log(log)
         runs.append((Path(path).stem, trajectory(log, scenario), scenario))
+    window = _window(args.window)
+    if window is not None:
+        for _, run, _ in runs:
+            window_ticks(run.times, window)  # every log's, before any figure is written
     name, traj, scenario = runs[0]
     if args.until is not None:
         traj = traj.until(args.until)
     written = [
         plot.trajectories(traj, scenario.body, out, f"{scenario.name} ({name})"),
-        plot.errors([(n, t) for n, t, _ in runs], _window(args.window), out),
+        plot.errors([(n, t) for n, t, _ in runs], window, out),
         plot.distances(traj, scenario.body, out),
         plot.modes(traj, out),
     ]
@@ -662,14 +672,20 @@ def _seed_given(seed: int) -> None:
 
 
 def _can_write(path: Path) -> None:
-    """Raise the OSError that writing `path` would, now: its folder is made and the file opened (removed if new)."""
+    """Raise the OSError that writing `path` would, now: its folder is made, and the file made and removed again,
+    or if something is there already (a dangling link too: the write makes its target), left as it is."""
+    import os
+
     if not path.parent.exists():
         path.parent.mkdir(parents=True)
-    existed = path.exists()
-    with path.open("ab"):
-        pass
-    if not existed:
-        path.unlink()
+    try:
+        made = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL)  # follows no link; fails on anything there
+    except FileExistsError:
+        if path.exists():  # a file (or a link to one): it must open for writing
+            os.close(os.open(path, os.O_WRONLY | os.O_APPEND))
+        return
+    os.close(made)
+    path.unlink()
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:

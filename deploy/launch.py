@@ -31,6 +31,7 @@ from formation.deploy.compiled import child_command
 from formation.deploy.netns import Namespaces
 from formation.deploy.record import END_LIMIT
 from formation.deploy.scenario import Scenario
+from formation.protocol.errors import InputError
 from formation.protocol.stop import PARENT_ENV, STOP
 from formation.protocol.transport import BLOCKING, ZenohOptions, free_port, open_session
 from formation.world.faults import Fault
@@ -400,7 +401,10 @@ def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tup
         except NotALogError:  # the recorder died before it wrote anything: a failed process, said by the caller
             log = None
         if log is not None and log.truths:
-            summary = summary_from_log(launch.scenario, log, window)
+            try:
+                summary = summary_from_log(launch.scenario, log, window)
+            except InputError:  # checked before the run, the window can miss only a run cut short: its default then
+                summary = summary_from_log(launch.scenario, log, None)
     if STOP:
         return 130, summary
     return (1 if launch.failed_children() or not finished or summary is None else 0), summary

@@ -526,11 +526,14 @@ def _robots(top: Table, source: str) -> tuple[RobotSpec, ...]:
 
 def _within_wire(robots: Sequence[RobotSpec], duration: float, source: str) -> None:
     """Every position the run can reach must fit the wire format (protocol.wire.MAX_COORD), or the robots drop
-    every observation as invalid: the farthest start, plus the farthest slot, plus the leader's path."""
+    every observation as invalid: the farthest start, plus the farthest slot, plus how far the leader gets (its
+    line, or its circle's diameter on a turn)."""
     leader = next(r for r in robots if r.role == "leader")
     start = max(abs(c) for r in robots for c in r.pose[:2])
     slot = max((math.hypot(*r.offset) for r in robots if r.role == "follower"), default=0.0)
-    reach = start + slot + math.hypot(*leader.velocity) * duration
+    v, omega = leader.velocity
+    path = abs(v) * duration if omega == 0.0 else min(abs(v) * duration, 2.0 * abs(v) / abs(omega))  # on a circle
+    reach = start + slot + path
     if reach > MAX_COORD:
         raise ScenarioError(
             source, "robots",

@@ -20,9 +20,14 @@ from formation.deploy.scenario import bundled
     ],
 )
 def test_an_output_that_cannot_be_written_is_one_line_and_exit_1(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], words: list[str], written: str
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, words: list[str], written: str
 ) -> None:
     """A folder that is a file: the machine's refusal, named by path, before any work (the sweep's trials too)."""
+
+    def no_trials(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the sweep ran before its --out was checked")
+
+    monkeypatch.setattr("formation.deploy.sweep.sweep", no_trials)
     blocked = tmp_path / "a-file"
     blocked.write_text("")
     log = tmp_path / "never-read.mcap"  # plot makes its folder before it reads the log
@@ -72,6 +77,10 @@ def test_main_called_with_argv_never_swaps_its_callers_modules_for_a_build(
     import sys
 
     import formation.deploy.cli as cli
+    from formation.deploy.compiled import engine
+
+    if engine() == "compiled":
+        pytest.skip("the suite itself runs compiled (a build on PYTHONPATH)")
 
     monkeypatch.setattr("formation.deploy.compiled.build_for", lambda wanted: tmp_path)  # "a build is cached"
     assert main(["simulate", "--set", "run.duration=0.5", "--json"]) == 0
@@ -79,3 +88,46 @@ def test_main_called_with_argv_never_swaps_its_callers_modules_for_a_build(
     capsys.readouterr()
     assert main(["simulate", "--set", "run.duration=0.5", "--engine", "compiled"]) == 1
     assert "called as main(argv), it runs the engine its caller imported" in capsys.readouterr().err
+
+
+def test_a_build_that_loaded_interpreted_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    from formation.deploy.cli import SWITCHED, _on_engine
+    from formation.deploy.compiled import CompileError, engine
+
+    if engine() == "compiled":
+        pytest.skip("the suite itself runs compiled (a build on PYTHONPATH)")
+    monkeypatch.setenv(SWITCHED, "/the/installation")  # as if run again on a build, which loaded interpreted
+    with pytest.raises(CompileError, match=r"not the compiled one it was given \(its build did not load compiled\)"):
+        _on_engine(None, "simulate", None)
+
+
+def test_a_simulation_refused_for_its_length_leaves_no_log(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "kept.mcap"
+    log.write_bytes(b"a file the user had")
+    assert main(["simulate", "--set", "run.duration=1e8", "--out", str(log), "--engine", "python"]) == 2
+    assert "would not fit in this machine" in capsys.readouterr().err and log.read_bytes() == b"a file the user had"
+
+
+def test_plot_refuses_a_window_outside_a_log_before_any_figure(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log, out = tmp_path / "short.mcap", tmp_path / "figures"
+    assert main(["simulate", "line", "--set", "run.duration=2", "--out", str(log), "--engine", "python"]) == 0
+    assert main(["plot", str(log), "--out", str(out), "--window", "10", "20"]) == 2
+    assert capsys.readouterr().err.endswith("--window 10 20: holds no tick of the run (its ticks: from 0 to 1.99 s)\n")
+    assert list(out.iterdir()) == []
+
+
+def test_checking_an_output_leaves_what_is_there_and_a_dangling_link_alone(tmp_path: Path) -> None:
+    from formation.deploy.cli import _can_write
+
+    _can_write(tmp_path / "new" / "log.mcap")
+    assert (tmp_path / "new").is_dir() and not (tmp_path / "new" / "log.mcap").exists()
+    kept = tmp_path / "kept.mcap"
+    kept.write_bytes(b"data")
+    _can_write(kept)
+    assert kept.read_bytes() == b"data"
+    link = tmp_path / "link.mcap"
+    link.symlink_to(tmp_path / "target.mcap")
+    _can_write(link)
+    assert link.is_symlink() and not (tmp_path / "target.mcap").exists()

@@ -90,13 +90,15 @@ def test_lockstep_run_is_the_simulation_summary_and_truth_byte_for_byte(fleet: F
 
 def test_sigint_mid_run_stops_every_process_and_finishes_the_log(fleet: Fleet, tmp_path: Path) -> None:
     log_path = tmp_path / "run.mcap"
-    run = fleet.cli("run", COLUMN, "--quiet", "--out", str(log_path), "--fleet", fleet.name)
+    # The window holds none of the ticks run before the signal: the summary then falls back to the default one.
+    run = fleet.cli("run", COLUMN, "--quiet", "--window", "150", "200", "--out", str(log_path), "--fleet", fleet.name)
     wait_for_truth(log_path, 200)
     assert len(fleet.pids()) >= 7  # launcher, router, recorder, world and three robots
     run.send_signal(signal.SIGINT)
-    _, err = run.communicate(timeout=60)
+    out, err = run.communicate(timeout=60)
     assert run.returncode == 130, err
     assert "interrupted by SIGINT" in err and "Traceback" not in err
+    assert " of 200 s simulated in " in out.splitlines()[0], out
     assert fleet.pids() == []
     log = read_run(log_path)
     assert log.complete, "the recorder must finish the file (summary and footer) on shutdown"

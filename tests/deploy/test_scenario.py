@@ -372,10 +372,14 @@ def test_slots_unsafe_in_formation_are_rejected_with_the_pair_and_distance() -> 
         (["robots.F1.offset=[0.0, 2e9]"], "2e+09 m from the origin (farthest start 100 m, slot 2e+09 m"),
         (["robots.R.pose=[999999999.0, 0.0, 0.0]"], "1e+09 m from the origin (farthest start 1e+09 m, slot 30 m"),
         (["robots.R.velocity=[1e7, 0.0]"], "the leader's path 2e+09 m"),
+        (["robots.R.velocity=[2.5, 0.5]", "run.duration=1e9"], None),  # it circles, 10 m across: never far
     ],
 )
-def test_a_run_that_would_leave_what_a_message_can_carry_is_refused(overrides: list[str], reach: str) -> None:
+def test_a_run_that_would_leave_what_a_message_can_carry_is_refused(overrides: list[str], reach: str | None) -> None:
     """Past protocol.wire.MAX_COORD every robot would drop every observation as invalid, and the run record nothing."""
+    if reach is None:
+        assert load_scenario(bundled("column"), overrides).run.duration == 1e9
+        return
     with pytest.raises(ScenarioError) as info:
         load_scenario(bundled("column"), overrides)
     assert info.value.key == "robots" and reach in info.value.problem and "beyond the 1e+09 m" in info.value.problem

@@ -224,6 +224,8 @@ def test_a_signal_cuts_a_simulation_short_with_130_and_a_finished_log(fleet: Fle
 def test_the_summary_of_a_cut_run_says_how_much_of_it_was_simulated(column: SimResult) -> None:
     doc = column.summary()
     assert "controller vss  200 s simulated in 20000 ticks of 0.01 s" in format_summary(doc).splitlines()[0]
+    whole = {**doc, "duration": 200.004}  # not a whole number of ticks: 20 000 of them, none missing
+    assert "controller vss  200.004 s simulated in 20000 ticks" in format_summary(whole).splitlines()[0]
     cut = {**doc, "ticks": 3089}  # what analyze reads from the log of a run interrupted at 30.89 s
     assert "controller vss  30.89 of 200 s simulated in 3089 ticks of 0.01 s" in format_summary(cut).splitlines()[0]
 

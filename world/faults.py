@@ -313,13 +313,16 @@ def parse_plan(
     return tuple(faults)
 
 
-def refuse_process_faults(faults: Sequence[Fault], command: str, why: str = "runs in one process") -> None:
-    """Process faults need real processes: an in-process run would silently ignore them."""
+def refuse_process_faults(
+    faults: Sequence[Fault], command: str, why: str = "runs in one process", flagged: bool = False
+) -> None:
+    """Process faults need real processes: an in-process run would silently ignore them. `flagged`: the faults are
+    the --fault flags', and named by the flag."""
     for i, fault in enumerate(faults):
         if not fault.is_channel:
             raise ScenarioError(
-                command,
-                f"faults[{i}].kind",
+                "--fault" if flagged else command,
+                f"{fault.kind}.kind" if flagged else f"faults[{i}].kind",
                 f"{fault.kind} is a process fault, carried out only by `formation run`; {command} {why}",
             )
 

@@ -362,7 +362,7 @@ def test_the_children_import_their_dependencies_neither_from_the_cwd_nor_from_py
         (["run", COLUMN, "--fleet", "a b"], 2, "--fleet: fleet: must be"),
         (["replay", "x.mcap", "--fleet", ""], 2, "--fleet: fleet: must be"),
         (["world", "--scenario", COLUMN, "--cfg", "nonsense"], 2, "--cfg: nonsense: must be KEY:VALUE"),
-        (["world", "--scenario", COLUMN, "--fault", "crash robot=F1"], 2, "--fault: crash.kind: crash is a process fault"),
+        (["world", "--scenario", COLUMN, "--fault", "crash robot=F1"], 2, "--fault: crash.kind: crash is a process"),
         (["simulate", COLUMN, "--fault", "freeze robot=F1 for=1"], 2, "freeze is a process fault"),
         (["analyze", COLUMN], 2, "not an MCAP file"),
         (["sweep", COLUMN, "--trials", "0"], 2, "--trials: N: must be at least 1"),

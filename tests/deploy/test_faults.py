@@ -90,10 +90,10 @@ def test_a_lockstep_run_with_process_faults_is_the_same_tick_for_tick_every_time
 
 
 @pytest.mark.process
-def test_a_held_fault_is_not_kept_back_by_one_not_yet_due_nor_fired_after_the_end(fleet: Fleet, tmp_path: Path) -> None:
+def test_a_held_fault_is_not_kept_back_by_one_not_yet_due(fleet: Fleet, tmp_path: Path) -> None:
     # The world holds at 5.01 s's tick with its truth at 5.00 s, when the world loss (5.005 s, first in the plan) is not
-    # due yet; a crash due at the last tick would come after the world's end.
-    plan = ("world-loss at=5.005 for=1", "crash robot=F1 at=5.01", "crash robot=F2 at=7.995")
+    # due yet. (A crash due after the last tick, which this run once also held, is refused by the loader now.)
+    plan = ("world-loss at=5.005 for=1", "crash robot=F1 at=5.01")
     doc, log, _ = run(fleet, tmp_path, COLUMN, "--set", "run.duration=8", *(a for f in plan for a in ("--fault", f)))
     assert events(log, "robot_failed") == [("robot_failed", "F1", pytest.approx(5.01))]
     described = [e.detail for e in read_run(log).events if e.kind == "fault"]

@@ -249,9 +249,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
     window = _run_window(args.window, scenario.run.ticks, scenario.run.dt)
     out = Path(args.out) if args.out else default_log_path()
-    _can_write(out)  # the recorder's file, said before any process starts
     netns = _namespaces(args, scenario)
     _check_profile(args, scenario.ids)
+    _can_write(out)  # the recorder's file, said before any process starts (after the input: it may make a folder)
     compiled = None
     if args.engine == "compiled":
         from formation.deploy.compiled import build

@@ -356,8 +356,9 @@ def _cmd_world(args: argparse.Namespace) -> int:
     _require_engine(args, "the world")
     scenario = load_scenario(_scenario_path(args), args.set or (), None, args.fault or ())
     # Process faults of the scenario file are the launcher's; given here by flag they could do nothing.
-    given = scenario.faults[len(scenario.faults) - len(args.fault or ()) :]
-    refuse_process_faults(given, "world", "takes channel faults only (the launcher acts on the processes)", True)
+    refuse_process_faults(
+        scenario.flag_faults, "world", "takes channel faults only (the launcher acts on the processes)", flagged=True
+    )
     options = WorldOptions(
         ZenohOptions.from_args(args, "world"),
         args.clock,

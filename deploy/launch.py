@@ -126,7 +126,7 @@ class Launch:
                 self.endpoint = self.listen or f"{scheme}/127.0.0.1:{free_port()}"
             self._spawn("router", ["router", "--listen", self.endpoint, "--fleet", self.fleet, *self._profile])
         self._spawn_recorder(self.out)
-        channel = [spec for spec, f in zip(self.fault_specs, self._fault_plan(), strict=True) if f.is_channel]
+        channel = [spec for spec, f in zip(self.fault_specs, self.scenario.flag_faults, strict=True) if f.is_channel]
         world = ["world", "--clock", self.clock, *self._client, "--await", "recorder", *self._engine]
         held = self.held_faults
         if held:  # the world waits for the launcher's view of the bus, and at each fault's tick for the fault
@@ -142,13 +142,8 @@ class Launch:
         in every run; in realtime the wall clock does not wait, and a fault lands when the launcher sees its time."""
         if self.clock != "lockstep":
             return ()
-        run = self.scenario.run
-        # One due at the last tick or later would come after the world's end (which it never holds for).
-        return tuple(f for f in self.scenario.process_faults if f.holds_lockstep and f.due_tick(run.dt) < run.ticks)
-
-    def _fault_plan(self) -> tuple[Fault, ...]:
-        """The faults given by --fault: the last ones of the scenario's plan."""
-        return self.scenario.faults[len(self.scenario.faults) - len(self.fault_specs) :]
+        # None is due after the last tick: the loader refuses a fault that would act after the run (parse_plan).
+        return tuple(f for f in self.scenario.process_faults if f.holds_lockstep)
 
     @property
     def _client(self) -> list[str]:

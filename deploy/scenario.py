@@ -93,6 +93,13 @@ class Scenario:
     robots: tuple[RobotSpec, ...]
     document: dict[str, Any]
     faults: tuple[Fault, ...] = ()
+    flagged: int = 0
+    """How many of the faults, the last ones, came from --fault flags rather than the file."""
+
+    @property
+    def flag_faults(self) -> tuple[Fault, ...]:
+        """The faults given by --fault: the last `flagged` ones of the plan."""
+        return self.faults[len(self.faults) - self.flagged :]
 
     @property
     def process_faults(self) -> tuple[Fault, ...]:
@@ -464,6 +471,7 @@ def scenario_from_document(
         robots=robots,
         document=copy.deepcopy(doc),
         faults=faults,
+        flagged=len(flagged),
     )
     if check_formation:
         _sampled_headings_settle(scenario, source)

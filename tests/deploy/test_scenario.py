@@ -405,3 +405,11 @@ def test_a_fault_that_would_act_after_the_run_s_last_tick_is_refused(tmp_path: P
         load_scenario(written, short)
     text = written.read_text().replace("duration = 200.0", "duration = 5.0")
     assert scenario_from_text(text, "log", "late", check_formation=False).faults  # a log's copy stays readable
+
+
+def test_the_scenario_knows_which_faults_its_flags_gave(tmp_path: Path) -> None:
+    written = tmp_path / "lossy.toml"
+    written.write_text(bundled("column").read_text() + '\n[[faults]]\nkind = "loss"\np = 0.1\n')
+    sc = load_scenario(written, faults=["latency delay=0.2", "crash robot=F1 at=3"])
+    assert [f.kind for f in sc.faults] == ["loss", "latency", "crash"]
+    assert [f.kind for f in sc.flag_faults] == ["latency", "crash"] and load_scenario(written).flag_faults == ()

@@ -269,8 +269,12 @@ def decide(
     # A rear route, once taken, is kept until the robot is on its slot's side of the line and safe.
     if state.mode == "ll_rear" and state.rear_id:
         rear_peer = next((p for p in peers if p.id == state.rear_id), None)
-        if rear_peer is not None and (
-            opposite_side(rear_peer) or body.unsafe(math.hypot(x - rear_peer.x, y - rear_peer.y))
+        # Only round a robot that still ranks above this one: a route kept round a robot that now yields to it
+        # (one got stuck since) let three stuck followers chase each other's rears away from the formation.
+        if (
+            rear_peer is not None
+            and rear_peer.rank < own_rank
+            and (opposite_side(rear_peer) or body.unsafe(math.hypot(x - rear_peer.x, y - rear_peer.y)))
         ):
             others = [p for _, p in actual if p.id != rear_peer.id]
             if not others:

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from formation.agents.geometry import desired_slot
-from formation.agents.supervisor import Peer, SupervisorParams, SupervisorState, decide, tracking_mode
+from formation.agents.supervisor import Peer, SupervisorParams, SupervisorState, decide, rank, tracking_mode
 
 FRESH = SupervisorState()
 # The paper's rules: D = 3, d = 1, delta = 0.3 (unsafe at 8, clearance 11.3), no lookahead, no dwell.
@@ -79,6 +79,21 @@ def test_ll_rear_37_when_the_slot_is_beyond_the_line_and_the_leaders_are_close()
     # ... and left once it is on its slot's side of the line F1-R and safe.
     _, decision = run((80.0, 5.0, 0.0), (-10.0, 0.0), [f1], state=state)
     assert decision.mode == "vr"
+
+
+def test_a_rear_route_is_left_once_its_robot_ranks_below() -> None:
+    # Taken round F1 (rank 1) by F2 (rank 2); then F2 gets stuck and ranks above F1, which now yields to it.
+    f1 = Peer("F1", 92.0, -8.0, 0.0, 2.5, 0.0, 1)
+    state, decision = run((95.0, -14.0, 0.0), (-10.0, 0.0), [f1])
+    assert decision.mode == "ll_rear" and state.rear_id == "F1"
+    still_wrong_side = (105.0, -10.0, 0.0)
+    _, decision = run(still_wrong_side, (-10.0, 0.0), [f1], state=state)
+    assert decision.mode == "ll_rear"
+    stuck = rank(2, stuck=True)
+    f1_below = Peer("F1", 92.0, -8.0, 0.0, 2.5, 0.0, rank(1))
+    assert stuck < f1_below.rank
+    _, decision = run(still_wrong_side, (-10.0, 0.0), [f1_below], state=state, priority=stuck)
+    assert decision.mode == "vr", "a route round a robot that yields to this one was kept (stuck followers ran away)"
 
 
 def test_no_rear_route_when_the_leaders_are_far_apart() -> None:

@@ -430,7 +430,8 @@ def agent_step(cfg: AgentConfig, state: AgentState, obs: Observation) -> AgentOu
         v, omega = 0.0, 0.0
     if bounded:
         v, omega = saturate(limits, mode, v, omega)
-    guarded = guard(cfg.safety, cfg.supervisor.body, limits, cfg.dt, pose, v, omega, peers)
+    # Steered round the followers pressing on it, a reference turned a whole tight line in a circle with it.
+    guarded = guard(cfg.safety, cfg.supervisor.body, limits, cfg.dt, pose, v, omega, peers, steer=mode != "lead")
     if guarded.binding:
         v, omega = guarded.v, guarded.omega
         if state.guarded != guarded.binding:

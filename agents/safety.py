@@ -106,12 +106,14 @@ def guard(
     v: float,
     omega: float,
     peers: Sequence[Peer],
+    steer: bool = True,
 ) -> Guarded:
     """The command closest to (v, omega) that keeps the rule against every neighbour.
 
-    When the rule holds the robot back to less than half its speed, it also steers: towards the tangent of
-    the binding neighbour that lies nearest its direction of travel, so that it slides past instead of
-    waiting for the neighbour (which may be waiting for it) to move.
+    When the rule holds the robot back to less than half its speed, it also steers (with `steer`): towards the
+    tangent of the binding neighbour that lies nearest its direction of travel, so that it slides past instead
+    of waiting for the neighbour (which may be waiting for it) to move. The reference on its lead path does not
+    steer: the followers yield to it, and it carries the formation's slots with it.
     """
     if not params.enabled or v == 0.0:
         return Guarded(v, omega, "")
@@ -120,7 +122,7 @@ def guard(
         return Guarded(v, omega, "")
     binding = high_id if v > high else low_id
     allowed = max(high, 0.0) if v > high else min(low, 0.0)
-    if abs(allowed) < 0.5 * abs(v):
+    if steer and abs(allowed) < 0.5 * abs(v):
         th = pose[2]
         travel = th if v > 0.0 else th + math.pi
         # The two tangents of the binding neighbour's circle; take the one nearer the direction of travel.

@@ -245,3 +245,17 @@ def test_the_heading_settles_at_u_over_det_on_a_straight_lead(controller: str, o
     cfg = replace(scenario("column").agent_config("F1"), offset=offset, controller=controller, lead_velocity=(2.0, 0.0))
     det = l if controller == "fl" else abs(r) + l
     assert heading_settling_rate(cfg) == pytest.approx(2.0 / det, rel=1e-6)
+
+
+def test_a_reference_held_back_by_a_follower_slows_on_its_path_and_is_not_steered_off_it() -> None:
+    # Steered round followers that press on it, the reference of a tight generated line turned with them in a
+    # circle for 600 s (bench/generated.py --turning seed 7046); followers yield to it, so it only slows.
+    sc = scenario("column")
+    cfg = sc.agent_config("R")
+    x, y, th = sc.robot("R").pose
+    v_lead, omega_lead = sc.robot("R").velocity
+    pressing = Broadcast("F1", 0, 0.0, x + 6.33, y + 0.2, math.pi, 2.5, 0.0, 1, "ll_reference")
+    out = agent_step(cfg, AgentState(), Observation("R", 1, 0.01, x, y, th, (pressing,)))
+    assert out.command.mode == "lead" and out.state.guarded == "F1"
+    assert 0.0 <= out.command.v < 0.5 * v_lead
+    assert out.command.omega == omega_lead

@@ -195,22 +195,27 @@ def test_the_generator_writes_the_margins_in_proportion_to_the_body_and_the_same
         assert b.pose[2] == a.pose[2] and b.offset == pytest.approx((a.offset[0] * SIXTEENTH, a.offset[1] * SIXTEENTH))
 
 
-def test_a_small_fleet_forms_with_its_margins_in_proportion_and_not_with_the_paper_robots_ones() -> None:
+def test_a_small_fleet_forms_untouched_with_margins_in_proportion_and_held_apart_with_the_paper_robots_ones() -> None:
     # `bench/generated.py --turning --scale 0.0625` seed 10: two 0.19 m robots 0.75 m apart, the lead at 0.05 m/s
-    # turning at -0.067 rad/s. With the big robots' margins (1 m of progress, a 0.3 m safety margin...) F1 ends
-    # 1.0 m off its slot; in proportion to its body it forms.
+    # turning at -0.067 rad/s. In proportion to its body it forms with no safety intervention. With the big robots'
+    # margins (1 m of progress, a 0.3 m safety margin...) the safety layer holds the pair apart again and again and
+    # F1 gets stuck (before 2026-12-23, when the guard still steered the reference, F1 ended 1.0 m off its slot).
     from formation.protocol.body import Body
 
     spec = FleetSpec("circle", 2, 0.7451358270953822, seed=10, v_max=0.09913039733756368, omega_max=1.96965540121851,
                      lead_speed=0.050267280510750655, assign="random", body=Body(0.1875, 0.0625, 0.01875),
                      tolerance=0.03125, lead_turn=-0.0668)  # fmt: skip
     text = scenario_toml(spec)
-    doc = simulate(scenario_from_text(text, "generated", "small")).summary()
+    scaled = simulate(scenario_from_text(text, "generated", "small"))
+    doc = scaled.summary()
     assert doc["contacts"] == 0 and doc["converged"], doc["robots"]
+    assert not [e for e in scaled.events if e.kind in ("safety", "stuck")]
     paper = ["supervisor.release_margin=0.5", "safety.margin=0.3", "progress.step=1", "progress.release=10",
              "gains.park.heading_within=0.5", "supervisor.approach=10"]  # fmt: skip
-    unscaled = simulate(scenario_from_text(text, "generated", "small", paper)).summary()
-    assert unscaled["contacts"] == 0 and not unscaled["converged"]
+    unscaled = simulate(scenario_from_text(text, "generated", "small", paper))
+    assert unscaled.summary()["contacts"] == 0
+    kinds = [e.kind for e in unscaled.events]
+    assert kinds.count("safety") > 10 and "stuck" in kinds, kinds
 
 
 def test_the_printed_command_writes_the_same_scenario_to_the_last_digit(tmp_path: Path) -> None:

@@ -28,7 +28,14 @@ from formation.protocol.transport import (
     report,
     serve_info,
 )
-from formation.protocol.wire import decode_observation, encode_broadcast, encode_command, encode_event, encode_stamp
+from formation.protocol.wire import (
+    decode_observation,
+    encode_broadcast,
+    encode_command,
+    encode_event,
+    encode_map,
+    encode_stamp,
+)
 
 
 class WorldWatchdog(threading.Thread):
@@ -137,6 +144,9 @@ def run_agent(cfg: AgentConfig, options: AgentOptions) -> int:
                         session.put(keys.event(event.kind, rid), encode_event(event), attachment=stamp, **BLOCKING)
                     # The command goes last: in lockstep the world moves on once it has it.
                     cmd_pub.put(encode_command(out.command), attachment=stamp)
+            watchdog.close()  # it may still put a hold command: before the robot says it has left
+            # After every other sample of this session, in the same order (same QoS): the recorder ends on it.
+            session.put(keys.left(rid), encode_map("left", {"id": rid}), **BLOCKING)
             token.undeclare()
         except Interrupted:
             pass

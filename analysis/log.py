@@ -44,6 +44,8 @@ LIBRARY = "formation 0.1"
 SCENARIO_ATTACHMENT = "scenario.toml"
 RUN_METADATA = "run"
 PROCESS_METADATA = "processes"
+RECORDER_METADATA = "recorder"
+"""Written by the recorder as it finishes: `ended`, why it stopped recording (`deploy/record.py`)."""
 FLUSH_INTERVAL = 0.5
 """Seconds between flushes: a killed writer loses at most this much (plus the sample in hand)."""
 
@@ -353,6 +355,8 @@ class RunLog:
     unanswered: dict[str, int] = field(default_factory=dict)
     """Per robot, observations in the log with no command for their tick."""
     segments: int = 1
+    ended: str = ""
+    """Why the recorder stopped (RECORDER_METADATA; "" if the file does not say: a killed recorder's)."""
 
 
 Message3 = tuple[Schema | None, ChannelRecord, Message]
@@ -529,6 +533,7 @@ def _merge(log: RunLog, more: RunLog) -> None:
     log.damaged_chunks += more.damaged_chunks
     log.complete = log.complete and more.complete
     log.stats = more.stats or log.stats
+    log.ended = more.ended
     log.processes = {**log.processes, **more.processes}
     log.run = log.run or more.run
     log.scenario_text = log.scenario_text or more.scenario_text
@@ -579,6 +584,8 @@ def _read_run(path: Path) -> RunLog:
                 log.run = dict(record.metadata)
             elif record.name == PROCESS_METADATA:
                 log.processes = {name: json.loads(text) for name, text in record.metadata.items()}
+            elif record.name == RECORDER_METADATA:
+                log.ended = str(record.metadata.get("ended", ""))
         elif record.name == SCENARIO_ATTACHMENT:
             log.scenario_text = record.data.decode("utf-8", errors="replace")
     log.complete = source.complete

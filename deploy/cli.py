@@ -397,17 +397,20 @@ def _cmd_record(args: argparse.Namespace) -> int:
     from formation.protocol.transport import ZenohOptions
 
     text, body, path = None, None, ""
+    robots: tuple[str, ...] = ()
     if args.scenario is not None:
         from formation.deploy.scenario import load_scenario
 
         path = _scenario_path(args)
-        body = load_scenario(path, args.set or (), args.controller, args.fault or ()).body
+        scenario = load_scenario(path, args.set or (), args.controller, args.fault or ())
+        body, robots = scenario.body, scenario.ids
         text = Path(path).read_bytes()
     metadata = run_metadata(
         path, list(args.set or ()), args.controller, fleet=args.fleet, clock=args.clock or "",
         faults=args.fault or (),
     )  # fmt: skip
-    return run_recorder(RecordConfig(Path(args.out), text, metadata, body), ZenohOptions.from_args(args, "recorder"))
+    config = RecordConfig(Path(args.out), text, metadata, body, robots)
+    return run_recorder(config, ZenohOptions.from_args(args, "recorder"))
 
 
 def _ms(seconds: float | None) -> str:

@@ -20,7 +20,7 @@ import msgpack
 import zenoh
 
 from formation.analysis.foxglove import ViewerTap
-from formation.analysis.log import PROCESS_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter
+from formation.analysis.log import PROCESS_METADATA, RECORDER_METADATA, RUN_METADATA, SCENARIO_ATTACHMENT, LogWriter
 from formation.protocol.body import Body
 from formation.protocol.stop import STOP
 from formation.protocol.transport import (
@@ -40,8 +40,9 @@ BURST = 256
 FIFO = 1 << 14
 """Samples the recorder's subscriber holds before the transport waits for it."""
 END_GRACE = 1.0
-"""After the world's end event, the recorder stops once nothing has arrived for this many seconds (samples
-still in flight: the robots' last ones), or after END_LIMIT seconds at most."""
+"""After the world's end event, the recorder stops once every robot of the scenario has said it left (`left/<id>`,
+its last sample), else once nothing has arrived for this many seconds (a robot that failed never says so), or
+after END_LIMIT seconds at most."""
 END_LIMIT = 10.0
 PROGRESS_PERIOD = 0.01
 """Seconds between two progress reports at most (with the world's RECORDER_LAG of 128 ticks, reports this
@@ -75,6 +76,8 @@ class RecordConfig:
     run: dict[str, str] = field(default_factory=dict)
     body: Body | None = None
     """With a body, the viewer channels (foxglove.SceneUpdate, foxglove.Log) are written live too."""
+    robots: tuple[str, ...] = ()
+    """The scenario's robots: once the run has ended and each has said it left, nothing of theirs is in flight."""
 
 
 def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
@@ -91,6 +94,7 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
             writer.attach(SCENARIO_ATTACHMENT, config.scenario_text)
         writer.metadata(RUN_METADATA, config.run)
         tap = ViewerTap(writer, config.body) if config.body is not None else None
+        ended = "stopped"  # by a signal or a failure, unless the loop below sees the run end
         try:
             # A FIFO drained by this thread: no Python callback (and no GIL hand-off) per sample. Bounded: a
             # recorder that falls behind holds the publishers back (they block) instead of filling memory.
@@ -102,6 +106,7 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
             progress = _Progress(session.declare_publisher(keys.recorded, allowed_destination=to_others, **BLOCKING))
             ending_at = last_heard = None
             roster_key, truth_key = keys.roster, keys.truth
+            staying = {keys.left(rid) for rid in config.robots}
             while not STOP:
                 # Drain a burst with no per-sample bookkeeping beyond the write; flush, clock and stop checks
                 # once per burst (a burst is bounded, so a stop request waits for at most BURST writes).
@@ -115,13 +120,18 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
                         roster = _roster(sample.payload.to_bytes()) or roster
                     elif key == end_key and ending_at is None:
                         ending_at = time.monotonic() + END_LIMIT
+                    elif key in staying:
+                        staying.discard(key)
                 writer.maybe_flush()
                 now = time.monotonic()
                 progress.report(now)
                 if wrote:
                     last_heard = now
                     continue
-                if ending_at is not None and (now > ending_at or now - (last_heard or now) > END_GRACE):
+                if ending_at is not None and (
+                    reason := _ended(bool(config.robots) and not staying, now, last_heard, ending_at)
+                ):
+                    ended = reason
                     break
                 time.sleep(IDLE_SLEEP)
             token.undeclare()
@@ -131,7 +141,17 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
             sub.undeclare()
         finally:
             writer.metadata(PROCESS_METADATA, {name: json.dumps(entry) for name, entry in roster.items()})
+            writer.metadata(RECORDER_METADATA, {"ended": ended})
     return 0
+
+
+def _ended(all_left: bool, now: float, last_heard: float | None, limit: float) -> str:
+    """Why the recorder stops now, after the run's end event ("" while it listens on)."""
+    if all_left:
+        return "every robot left"
+    if now - (last_heard or now) > END_GRACE:
+        return f"nothing heard for {END_GRACE:g} s"
+    return f"{END_LIMIT:g} s after the end" if now > limit else ""
 
 
 def _write(writer: LogWriter, sample: Any, tap: ViewerTap | None) -> str:

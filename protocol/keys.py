@@ -74,6 +74,10 @@ class FleetKeys:
         """World -> robot: the run is over."""
         return f"{self.prefix}/world/{rid}/end"
 
+    def left(self, rid: str) -> str:
+        """Robot -> recorder: the robot's last sample, put after every other one it sent, once it has its end."""
+        return f"{self.prefix}/left/{rid}"
+
     @property
     def recorded(self) -> str:
         """Recorder -> world: how far the log has got (the stamp of the newest ground truth written)."""

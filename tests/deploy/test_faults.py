@@ -72,6 +72,8 @@ def test_f1_crashes_at_50_s_and_f2_keeps_clear_and_finishes_in_its_slot(fleet: F
     last_command = max(tick for tick, robot in read_run(log).answered if robot == "F1")
     assert failed[1] == "F1" and fault[2] == failed[2] == pytest.approx(50.0)
     assert last_command == round(50.0 / doc["dt"]) - 1
+    # F1 never says it left: the recorder stopped on the quiet after the end instead.
+    assert read_run(log).ended == "nothing heard for 1 s"
 
 
 @pytest.mark.process

@@ -81,7 +81,18 @@ def test_lockstep_run_is_the_simulation_summary_and_truth_byte_for_byte(fleet: F
     assert len(ran_truth) == ran["ticks"] == round(ran["duration"] / ran["dt"])
     assert ran_truth == sim_truth
 
-    processes = read_run(run_log).processes
+    log = read_run(run_log)
+    # The recorder stopped once every robot said it left, which is the last sample each robot sent.
+    assert log.ended == "every robot left"
+    last_sent: dict[str, tuple[int, int, str]] = {}
+    with run_log.open("rb") as f:
+        for k, (_, channel, message) in enumerate(make_reader(f).iter_messages(log_time_order=False)):
+            parts = channel.topic.split("/")
+            if parts[2] in ("robot", "left"):
+                last_sent[parts[3]] = max(last_sent.get(parts[3], (0, 0, "")), (message.log_time, k, parts[2]))
+    assert {rid: kind for rid, (_, _, kind) in last_sent.items()} == {"R": "left", "F1": "left", "F2": "left"}
+
+    processes = log.processes
     robots = {rid: processes[rid] for rid in ("R", "F1", "F2")}
     pids = [p["pid"] for p in robots.values()] + [processes["world"]["pid"], processes["recorder"]["pid"]]
     assert len(set(pids)) == 5, processes
@@ -131,15 +142,16 @@ def test_a_signal_while_the_launcher_waits_for_a_hung_recorder_exits_130_and_the
     fleet: Fleet, tmp_path: Path
 ) -> None:
     log_path, endpoint = tmp_path / "run.mcap", f"tcp/127.0.0.1:{free_port()}"
+    # F2 crashed never says it left: the recorder then listens on for END_GRACE after the world's end.
     run = fleet.cli(
         "run", COLUMN, "--quiet", "--set", "run.duration=20", "--out", str(log_path), "--fleet", fleet.name,
-        "--listen", endpoint,
+        "--listen", endpoint, "--fault", "crash robot=F2 at=10",
     )  # fmt: skip
     (recorder,) = _wait_for(lambda: role_pids(fleet, "record"))
     ended = threading.Event()
 
     def freeze(_sample: object) -> None:
-        # The recorder listens for END_GRACE after the world's end: frozen now, it never exits by itself.
+        # Frozen within its END_GRACE, the recorder never exits by itself.
         os.kill(recorder, signal.SIGSTOP)
         ended.set()
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -32,12 +34,23 @@ def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
 
 
-def doctor(path: object) -> subprocess.CompletedProcess[str]:
-    """pymcap-cli's `doctor`: an MCAP checker nobody here wrote."""
+def doctors(*paths: object) -> list[subprocess.CompletedProcess[str]]:
+    """pymcap-cli's `doctor`, an MCAP checker nobody here wrote, on every file at once (9 s for a 30 s log)."""
     exe = Path(sys.executable).parent / "pymcap-cli"
-    return subprocess.run(
-        [str(exe) if exe.exists() else "pymcap-cli", "doctor", str(path)], capture_output=True, text=True, timeout=300
-    )
+    argv = [str(exe) if exe.exists() else "pymcap-cli", "doctor"]
+    with contextlib.ExitStack() as stack:
+        started = []
+        for path in paths:
+            out = stack.enter_context(tempfile.TemporaryFile("w+"))
+            started.append((subprocess.Popen([*argv, str(path)], stdout=out, stderr=subprocess.STDOUT, text=True), out))
+            stack.callback(started[-1][0].wait)
+            stack.callback(started[-1][0].kill)  # runs first: a doctor still running when a wait fails is ended
+        done = []
+        for proc, out in started:
+            code = proc.wait(300)
+            out.seek(0)
+            done.append(subprocess.CompletedProcess(proc.args, code, out.read(), ""))
+    return done
 
 
 def without_wall_time(doc: dict[str, object]) -> dict[str, object]:
@@ -153,15 +166,26 @@ def test_verify_says_when_the_robots_samples_do_not_decode(logs: dict[str, objec
     assert f"nothing to check (no observations with commands in the log; {2 * 3 * TICKS} robot samples" in done.stderr
 
 
-def test_independent_mcap_checker_accepts_our_logs(logs: dict[str, object]) -> None:
-    for which in ("sim", "run"):
-        done = doctor(logs[which])
-        assert done.returncode == 0, done.stdout + done.stderr
-        assert "passed MCAP doctor checks" in " ".join(done.stdout.split())
-
-
 # Cuts within the data: the last few per cent of a log are its summary and what follows the last ground truth.
-@pytest.mark.parametrize("fraction", [0.31, 0.64, 0.9])
+CUTS = (0.31, 0.64, 0.9)
+
+
+def test_independent_mcap_checker_accepts_our_logs_and_the_repaired_ones(
+    logs: dict[str, object], tmp_path: Path
+) -> None:
+    data = Path(logs["run"]).read_bytes()  # type: ignore[arg-type]
+    repaired = []
+    for fraction in CUTS:
+        cut, fixed = tmp_path / f"cut{fraction}.mcap", tmp_path / f"fixed{fraction}.mcap"
+        cut.write_bytes(data[: int(len(data) * fraction)])
+        assert cli("repair", str(cut), "-o", str(fixed)).returncode == 0
+        repaired.append(fixed)
+    for done in doctors(logs["sim"], logs["run"], *repaired):
+        assert done.returncode == 0, done.stdout
+        assert "passed MCAP doctor checks" in " ".join(done.stdout.split()), done.stdout
+
+
+@pytest.mark.parametrize("fraction", CUTS)
 def test_a_truncated_log_is_analysed_and_repaired(logs: dict[str, object], tmp_path: Path, fraction: float) -> None:
     data = Path(logs["run"]).read_bytes()  # type: ignore[arg-type]
     cut = tmp_path / "cut.mcap"
@@ -180,9 +204,7 @@ def test_a_truncated_log_is_analysed_and_repaired(logs: dict[str, object], tmp_p
     assert cli("repair", str(cut), "-o", str(fixed)).returncode == 0
     log = read_run(fixed)
     assert log.complete and len(log.truths) == doc["ticks"]
-    assert log.scenario_text is not None and log.run["clock"] == "lockstep"
-    checked = doctor(fixed)
-    assert checked.returncode == 0, checked.stdout
+    assert log.scenario_text is not None and log.run["clock"] == "lockstep"  # pymcap-cli checks it: above
 
 
 def test_viewer_channels_follow_foxglove_schemas(logs: dict[str, object]) -> None:

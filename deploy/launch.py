@@ -24,9 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation.analysis.log import NotALogError, read_run, segment_path
-from formation.analysis.metrics import reference_of
-from formation.analysis.report import summary_from_log
 from formation.deploy.compiled import child_command
 from formation.deploy.netns import Namespaces
 from formation.deploy.record import END_LIMIT
@@ -252,6 +249,8 @@ class Launch:
             if fault.kind == "restart":
                 self._spawn_agent(target)
             elif fault.kind == "recorder-loss":
+                from formation.analysis.log import segment_path
+
                 self.segments += 1
                 self._spawn_recorder(segment_path(self.out, self.segments))
         elif fault.kind == "freeze":
@@ -327,6 +326,7 @@ class Monitor(threading.Thread):
 
     def run(self) -> None:
 
+        from formation.analysis.metrics import reference_of
         from formation.protocol.messages import Event
         from formation.protocol.wire import decode_truth, encode_event, encode_stamp
 
@@ -379,6 +379,10 @@ def run_launch(launch: Launch, window: tuple[float, float] | None = None) -> tup
     monitor = None
     try:
         launch.start()
+        # The log tools (numpy, mcap: 0.3-0.6 s to import) only after every child is started: they start meanwhile.
+        from formation.analysis.log import NotALogError, read_run
+        from formation.analysis.report import summary_from_log
+
         if launch.progress or launch.scenario.process_faults:
             monitor = Monitor(launch.zenoh, launch.scenario, launch.progress)
             monitor.start()

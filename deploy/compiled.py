@@ -3,8 +3,9 @@
 Nothing here is a second copy of a law. `build` copies this installation's `formation` sources into a
 cache directory, compiles the per-tick modules (CORE) with mypyc from exactly those files, and returns a
 directory to put first on PYTHONPATH: every `formation.*` import then resolves there, compiled where CORE
-says and interpreted elsewhere. The directory's name is a hash of the sources, the Python, the mypy version
-and the C flags, so an edit to any source builds a new one and a stale build is never used.
+says and interpreted elsewhere. The directory's name is a hash of the sources, the Python, the mypy version,
+the C flags and the setup script (BUILD_SETUP), so an edit to any source builds a new one and a stale build is
+never used.
 
 Floating point: the C compiler is told not to contract a * b + c into a fused multiply-add (it would on
 CPUs that have one), so the compiled modules compute the same doubles as CPython. tests/deploy/test_compiled.py
@@ -53,6 +54,38 @@ KEY_LENGTH = 20
 DONE = "complete"
 """Written last into a finished build: a directory without it is an interrupted build, never used."""
 ENGINES = ("python", "compiled")
+BUILD_SETUP = """\
+import os
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+from setuptools import setup
+from mypyc.build import mypycify
+import distutils.ccompiler
+
+
+def compile_in_parallel(self, sources, output_dir=None, macros=None, include_dirs=None, debug=0, extra_preargs=None,
+                        extra_postargs=None, depends=None):
+    macros, objects, extra_postargs, pp_opts, build = self._setup_compile(
+        output_dir, macros, include_dirs, sources, depends, extra_postargs)
+    cc_args = self._get_cc_args(pp_opts, debug, extra_preargs)
+
+    def one(obj):
+        source, ext = build[obj]
+        self._compile(obj, source, ext, cc_args, extra_postargs, pp_opts)
+
+    with ThreadPoolExecutor(int(os.environ["FORMATION_BUILD_JOBS"])) as pool:
+        list(pool.map(one, objects))
+    return objects
+
+
+if all(hasattr(distutils.ccompiler.CCompiler, name) for name in ("_setup_compile", "_get_cc_args", "_compile")):
+    distutils.ccompiler.CCompiler.compile = compile_in_parallel  # else one file after another, as setuptools does
+setup(name="formation-compiled", ext_modules=mypycify(sys.argv.pop(1).split(","), multi_file=True))
+"""
+"""The build's setup script. One C file per module (mypyc's multi_file), compiled on every core at once: a build took
+38 s on one core, most of it one 5.4 MB C file. Calls between the modules stay native; the C compiler no longer inlines
+across them (bench/engine.py compares the two)."""
 
 
 class CompileError(FormationError, RuntimeError):
@@ -200,7 +233,7 @@ def build_key(files: dict[str, bytes]) -> str:
     import hashlib
 
     digest = hashlib.sha256()
-    digest.update(f"{sys.version}|{sys.platform}|{_mypy_version()}|{_cflags()}|{'|'.join(CORE)}".encode())
+    digest.update(f"{sys.version}|{sys.platform}|{_mypy_version()}|{_cflags()}|{'|'.join(CORE)}|{BUILD_SETUP}".encode())
     for name in sorted(files):
         digest.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
     return digest.hexdigest()[:KEY_LENGTH]
@@ -252,10 +285,14 @@ def _build(root: Path | None, quiet: bool) -> Path:
         (work / "mypy.ini").write_text("[mypy]\nignore_missing_imports = True\n")
         env = {**os.environ, "CFLAGS": _cflags()}
         env.pop("MYPYPATH", None)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        env["FORMATION_BUILD_JOBS"] = str(cores or 1)
         log = work / "mypyc.log"
+        (work / "setup.py").write_text(BUILD_SETUP)
+        modules = ",".join(f"formation/{m}" for m in CORE)
         with log.open("wb") as out:
             done = subprocess.run(
-                [sys.executable, "-m", "mypyc", *(f"formation/{m}" for m in CORE)],
+                [sys.executable, "setup.py", modules, "build_ext", "--inplace"],
                 cwd=work, env=env, stdout=out, stderr=subprocess.STDOUT, check=False,
             )  # fmt: skip
         if done.returncode != 0:
@@ -265,6 +302,7 @@ def _build(root: Path | None, quiet: bool) -> Path:
             raise CompileError(f"mypyc could not build the compiled engine ({first}); full log in {log}")
         for scratch in ("build", ".mypy_cache"):  # 12 of a build's 15 MB, and nothing imports them
             shutil.rmtree(work / scratch, ignore_errors=True)
+        (work / "setup.py").unlink()
         (work / DONE).write_text(" ".join(CORE) + "\n")
         (work / DONE).chmod(0o666)  # every user of a shared cache marks the build used
         work.chmod(0o755)  # mkdtemp made it private; a shared cache is read by others

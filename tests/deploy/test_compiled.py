@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 
+import formation.deploy.compiled as compiled
 from formation.deploy.compiled import (
     CORE,
     DONE,
@@ -58,7 +59,7 @@ def test_a_worker_on_the_wrong_engine_refuses_the_job() -> None:
         trial(job)
 
 
-def test_the_build_key_follows_every_source_byte_and_the_c_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_build_key_follows_every_source_byte_the_cflags_and_the_setup(monkeypatch: pytest.MonkeyPatch) -> None:
     files = {"agents/laws.py": b"x = 1\n", "deploy/scenarios/column.toml": b"[run]\n"}
     monkeypatch.delenv("CFLAGS", raising=False)
     key = build_key(files)
@@ -67,6 +68,9 @@ def test_the_build_key_follows_every_source_byte_and_the_c_flags(monkeypatch: py
     assert key != build_key({**files, "agents/extra.py": b""})
     monkeypatch.setenv("CFLAGS", "-O1")
     assert build_key(files) != key
+    flags_key = build_key(files)
+    monkeypatch.setattr(compiled, "BUILD_SETUP", compiled.BUILD_SETUP.replace("multi_file=True", "multi_file=False"))
+    assert build_key(files) != flags_key  # another recipe is another build
 
 
 def test_each_frozen_dataclass_of_the_core_gets_an_init_with_the_dataclass_parameters() -> None:

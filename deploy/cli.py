@@ -471,6 +471,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
     if args.until is not None and not (math.isfinite(args.until) and args.until >= 0.0):
         raise ScenarioError("--until", "T", f"must be a time >= 0 (s), got {args.until:g}")
+    if args.frames < 1:
+        raise ScenarioError("--frames", "N", f"must be a number of frames >= 1, got {args.frames}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = []
@@ -492,7 +494,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         plot.modes(traj, out),
     ]
     if args.gif:
-        written.append(plot.animation(traj, scenario.body, out))
+        written.append(plot.animation(traj, scenario.body, out, args.frames))
     for path in written:
         print(path)
     return 0
@@ -925,6 +927,7 @@ def build_parser() -> argparse.ArgumentParser:
     plo.add_argument("--out", required=True, metavar="DIR", help="directory for the PNGs")
     plo.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="window of the error plot (s)")
     plo.add_argument("--gif", action="store_true", help="also write formation.gif")
+    plo.add_argument("--frames", type=int, default=120, metavar="N", help="frames of the gif, at 15 a second (120)")
     plo.add_argument("--until", type=float, metavar="T", help="draw paths, distances and modes up to T (s)")
     plo.set_defaults(handler=_cmd_plot)
 

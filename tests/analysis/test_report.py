@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import jsonschema
+import PIL.Image
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Attachment, Metadata
@@ -258,12 +259,17 @@ def test_export_adds_viewer_channels_to_a_plain_log(tmp_path: Path) -> None:
 
 
 def test_compare_prints_the_robustness_table(tmp_path: Path) -> None:
-    paths = []
-    for law in ("vss", "fl"):
-        path = tmp_path / f"{law}.mcap"
-        done = cli("simulate", str(bundled("robustness")), "--controller", law, "--out", str(path))
-        assert done.returncode == 0, done.stderr
-        paths.append(str(path))
+    paths = [str(tmp_path / f"{law}.mcap") for law in ("vss", "fl")]
+    with contextlib.ExitStack() as stack:  # both at once: each is a whole 200 s run
+        sims = []
+        for law, path in zip(("vss", "fl"), paths, strict=True):
+            argv = [*CLI, "simulate", str(bundled("robustness")), "--controller", law, "--out", path]
+            sims.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+            stack.callback(sims[-1].wait)
+            stack.callback(sims[-1].kill)
+        for sim in sims:
+            _, err = sim.communicate(timeout=300)
+            assert sim.returncode == 0, err
     done = cli("compare", *paths, "--window", "100", "200", "--json")
     rows = {r["axis"]: r for r in json.loads(done.stdout)["rows"]}
     # bench/robustness.py: at the default FL gain VSS fluctuates less on every axis, but its dx mean is farther.
@@ -287,11 +293,14 @@ def test_logs_without_a_follower_in_common_are_one_line_from_compare(tmp_path: P
 
 
 def test_plot_writes_every_figure(logs: dict[str, object], tmp_path: Path) -> None:
-    done = cli("plot", str(logs["run"]), str(logs["sim"]), "--out", str(tmp_path), "--gif", "--until", "10")
+    args = ("--out", str(tmp_path), "--gif", "--frames", "12", "--until", "10")
+    done = cli("plot", str(logs["run"]), str(logs["sim"]), *args)
     assert done.returncode == 0, done.stderr
     for name in ("trajectories.png", "errors.png", "distances.png", "modes.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "formation.gif").read_bytes()[:6] == b"GIF89a"
+    with PIL.Image.open(tmp_path / "formation.gif") as gif:
+        assert gif.n_frames == 12
 
 
 REPLAY_LISTENER = """

@@ -70,6 +70,11 @@ def test_plot_refuses_an_until_that_is_no_time_of_a_run(capsys: pytest.CaptureFi
     assert capsys.readouterr().err == f"formation: error: --until: T: must be a time >= 0 (s), got {float(until):g}\n"
 
 
+def test_plot_refuses_a_gif_of_no_frames(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["plot", "never-read.mcap", "--out", "never-made", "--gif", "--frames", "0"]) == 2
+    assert capsys.readouterr().err == "formation: error: --frames: N: must be a number of frames >= 1, got 0\n"
+
+
 def test_main_called_with_argv_never_swaps_its_callers_modules_for_a_build(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -108,7 +108,7 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
 
     Matching is by inclusion (a rule's key expression must include the message's), per direction as the
     router sees it: ingress is what a client sends, egress what it is sent.
-    - robot ID: put on robot/ID/** and event/*/ID; subscribe to world/ID/** only; its liveliness token
+    - robot ID: put on robot/ID/**, event/*/ID and left/ID; subscribe to world/ID/** only; its liveliness token
       alive/ID; answers queries on info/ID. It may learn which keys others subscribe to (no data), which a
       declared publisher needs in order to send at all.
     - world: put on world/** and event/**; subscribe to robot/**, to the recorder's progress and to the
@@ -143,7 +143,12 @@ def access_control(fleet: str, robots: Iterable[str], routers: Iterable[str] = (
             f"robot_{rid}",
             [rid],
             [
-                _rule(f"{rid}_put", "ingress", data, [keys.pose(rid).rsplit("/", 1)[0] + "/**", f"{p}/event/*/{rid}"]),
+                _rule(
+                    f"{rid}_put",
+                    "ingress",
+                    data,
+                    [keys.pose(rid).rsplit("/", 1)[0] + "/**", f"{p}/event/*/{rid}", keys.left(rid)],
+                ),
                 _rule(f"{rid}_subscribe", "ingress", declare, [f"{p}/world/{rid}/**"]),
                 _rule(f"{rid}_receive", "egress", data, [f"{p}/world/{rid}/**"]),
                 _rule(f"{rid}_token", "ingress", ["liveliness_token"], [keys.alive(rid)]),

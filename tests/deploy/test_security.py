@@ -93,6 +93,9 @@ def test_a_secure_lockstep_run_with_a_crash_is_the_local_run_byte_for_byte(
     assert motion_fields(ran) == motion_fields(reference)
     assert truth_payloads(secure_log) == truth_payloads(local_log) and len(truth_payloads(secure_log)) == 500
     assert fleet.pids() == []
+    # The router lets each robot say it left (F1 crashed, and never does).
+    said = {topic.rsplit("/", 1)[1] for topic, n in read_run(secure_log).counts.items() if "/left/" in topic and n}
+    assert said == {"R", "F2"}
 
 
 STRANGER = """

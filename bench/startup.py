@@ -26,31 +26,25 @@ from formation.deploy.scenario import bundled, load_scenario
 from formation.protocol.transport import free_port
 
 CLI = (sys.executable, "-m", "formation.deploy.cli")
-CLIENT = """
+SESSION = """
 import json, sys, zenoh
+mode, endpoint = sys.argv[1:3]
 cfg = zenoh.Config()
-cfg.insert_json5("mode", '"client"')
+cfg.insert_json5("mode", json.dumps(mode))
 cfg.insert_json5("scouting/multicast/enabled", "false")
-cfg.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+cfg.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([endpoint]))
 with zenoh.open(cfg):
-    pass
-"""
-ROUTER = """
-import json, sys, time, zenoh
-cfg = zenoh.Config()
-cfg.insert_json5("mode", '"router"')
-cfg.insert_json5("scouting/multicast/enabled", "false")
-cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-with zenoh.open(cfg):
-    print("up", flush=True)
-    sys.stdin.read()
+    if mode == "router":  # up until the launcher closes its stdin
+        print("up", flush=True)
+        sys.stdin.read()
 """
 LAUNCHER = """
 import subprocess, sys
-endpoint, clients, client, router = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
-hub = subprocess.Popen([sys.executable, "-c", router, endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+endpoint, clients, session = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+pipes = {"stdin": subprocess.PIPE, "stdout": subprocess.PIPE}
+hub = subprocess.Popen([sys.executable, "-c", session, "router", endpoint], **pipes)
 hub.stdout.readline()
-procs = [subprocess.Popen([sys.executable, "-c", client, endpoint]) for _ in range(clients)]
+procs = [subprocess.Popen([sys.executable, "-c", session, "client", endpoint]) for _ in range(clients)]
 codes = [p.wait() for p in procs]
 hub.stdin.close()
 sys.exit(max([hub.wait(), *codes]))
@@ -69,7 +63,7 @@ def run_once(scenario: str, duration: float, out: Path, k: int) -> tuple[float, 
 def floor_once(clients: int) -> float:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     started = time.perf_counter()
-    subprocess.run([sys.executable, "-c", LAUNCHER, endpoint, str(clients), CLIENT, ROUTER], check=True)
+    subprocess.run([sys.executable, "-c", LAUNCHER, endpoint, str(clients), SESSION], check=True)
     return time.perf_counter() - started
 
 

@@ -145,8 +145,10 @@ def run_agent(cfg: AgentConfig, options: AgentOptions) -> int:
                     # The command goes last: in lockstep the world moves on once it has it.
                     cmd_pub.put(encode_command(out.command), attachment=stamp)
             watchdog.close()  # it may still put a hold command: before the robot says it has left
-            # After every other sample of this session, in the same order (same QoS): the recorder ends on it.
-            session.put(keys.left(rid), encode_map("left", {"id": rid}), **BLOCKING)
+            if not watchdog.is_alive():  # else (stuck in a put) it could put after `left`: the recorder waits instead
+                # After every other sample of this session, in the same order (same QoS), and sent at once (express):
+                # the recorder ends on it.
+                session.put(keys.left(rid), encode_map("left", {"id": rid}), **{**BLOCKING, "express": True})
             token.undeclare()
         except Interrupted:
             pass

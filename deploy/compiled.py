@@ -85,7 +85,7 @@ setup(name="formation-compiled", ext_modules=mypycify(sys.argv.pop(1).split(",")
 """
 """The build's setup script. One C file per module (mypyc's multi_file), compiled on every core at once: a build took
 38 s on one core, most of it one 5.4 MB C file. Calls between the modules stay native; the C compiler no longer inlines
-across them (bench/engine.py compares the two)."""
+across them (bench/build.py compares the two)."""
 
 
 class CompileError(FormationError, RuntimeError):

@@ -26,7 +26,6 @@ from typing import Any
 
 from formation.deploy.compiled import child_command
 from formation.deploy.netns import Namespaces
-from formation.deploy.record import END_LIMIT
 from formation.deploy.scenario import Scenario
 from formation.protocol.errors import InputError
 from formation.protocol.stop import PARENT_ENV, STOP
@@ -274,6 +273,8 @@ class Launch:
         ended = world is not None and world.returncode == 0
         self._end([p for name, p in self.children.items() if name not in ("recorder", "router")], ended, END_WAIT)
         if "recorder" in self.children:
+            from formation.deploy.record import END_LIMIT  # imports the log writer (mcap): only now
+
             # The recorder listens on after the end for what is still in flight (at most END_LIMIT).
             self._end([self.children["recorder"]], ended, END_LIMIT + END_WAIT)
         router = self.children.get("router")

@@ -44,6 +44,9 @@ END_GRACE = 1.0
 its last sample), else once nothing has arrived for this many seconds (a robot that failed never says so), or
 after END_LIMIT seconds at most."""
 END_LIMIT = 10.0
+END_TAIL = 0.1
+"""Seconds of quiet the recorder still waits once every robot has left: for the launcher's own last events, which
+come from another session (a fault event on the last tick)."""
 PROGRESS_PERIOD = 0.01
 """Seconds between two progress reports at most (with the world's RECORDER_LAG of 128 ticks, reports this
 often hold back only a world faster than 12 800 ticks/s)."""
@@ -120,7 +123,7 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
                         roster = _roster(sample.payload.to_bytes()) or roster
                     elif key == end_key and ending_at is None:
                         ending_at = time.monotonic() + END_LIMIT
-                    elif key in staying:
+                    elif key in staying and ending_at is not None:  # a robot leaves after the end, never before
                         staying.discard(key)
                 writer.maybe_flush()
                 now = time.monotonic()
@@ -147,9 +150,10 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
 
 def _ended(all_left: bool, now: float, last_heard: float | None, limit: float) -> str:
     """Why the recorder stops now, after the run's end event ("" while it listens on)."""
-    if all_left:
+    quiet = now - (last_heard or now)
+    if all_left and quiet > END_TAIL:
         return "every robot left"
-    if now - (last_heard or now) > END_GRACE:
+    if quiet > END_GRACE:
         return f"nothing heard for {END_GRACE:g} s"
     return f"{END_LIMIT:g} s after the end" if now > limit else ""
 

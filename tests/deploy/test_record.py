@@ -15,6 +15,7 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
 from formation.analysis.log import FLUSH_INTERVAL, read_run
+from formation.deploy.record import END_GRACE, END_LIMIT, END_TAIL, _ended
 from formation.deploy.scenario import bundled
 from formation.protocol.keys import FleetKeys
 from formation.protocol.transport import ZenohOptions, free_port, open_session
@@ -34,6 +35,16 @@ def last_log_time(path: Path) -> int:
         except (McapError, EOFError, ValueError):
             pass
     return last
+
+
+def test_after_the_end_the_recorder_stops_once_all_left_and_quiet_else_after_the_grace_or_the_limit() -> None:
+    heard, limit = 100.0, 100.0 + END_LIMIT
+    assert _ended(True, heard + END_TAIL / 2, heard, limit) == ""  # all left, but the launcher may still speak
+    assert _ended(True, heard + 2 * END_TAIL, heard, limit) == "every robot left"
+    assert _ended(False, heard + 2 * END_TAIL, heard, limit) == ""  # one still to leave (or failed)
+    assert _ended(False, heard + 2 * END_GRACE, heard, limit) == f"nothing heard for {END_GRACE:g} s"
+    assert _ended(False, limit + 1.0, limit + 0.5, limit) == f"{END_LIMIT:g} s after the end"  # a flood never quiet
+    assert _ended(False, heard, None, limit) == ""
 
 
 @pytest.mark.process

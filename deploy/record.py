@@ -123,7 +123,7 @@ def run_recorder(config: RecordConfig, options: ZenohOptions) -> int:
                         roster = _roster(sample.payload.to_bytes()) or roster
                     elif key == end_key and ending_at is None:
                         ending_at = time.monotonic() + END_LIMIT
-                    elif key in staying and ending_at is not None:  # a robot leaves after the end, never before
+                    elif ending_at is not None and key in staying:  # a robot leaves after the end, never before
                         staying.discard(key)
                 writer.maybe_flush()
                 now = time.monotonic()

@@ -35,23 +35,27 @@ def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
 
 
-def doctors(*paths: object) -> list[subprocess.CompletedProcess[str]]:
-    """pymcap-cli's `doctor`, an MCAP checker nobody here wrote, on every file at once (9 s for a 30 s log)."""
-    exe = Path(sys.executable).parent / "pymcap-cli"
-    argv = [str(exe) if exe.exists() else "pymcap-cli", "doctor"]
+def at_once(*argvs: list[str], timeout: float = 300) -> list[subprocess.CompletedProcess[str]]:
+    """Run the commands side by side (2 cores); each one's stdout and stderr together, as its stdout."""
     with contextlib.ExitStack() as stack:
         started = []
-        for path in paths:
+        for argv in argvs:
             out = stack.enter_context(tempfile.TemporaryFile("w+"))
-            started.append((subprocess.Popen([*argv, str(path)], stdout=out, stderr=subprocess.STDOUT, text=True), out))
+            started.append((subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, text=True), out))
             stack.callback(started[-1][0].wait)
-            stack.callback(started[-1][0].kill)  # runs first: a doctor still running when a wait fails is ended
+            stack.callback(started[-1][0].kill)  # runs first: one still running when a wait fails is ended
         done = []
         for proc, out in started:
-            code = proc.wait(300)
+            code = proc.wait(timeout)
             out.seek(0)
             done.append(subprocess.CompletedProcess(proc.args, code, out.read(), ""))
     return done
+
+
+def doctors(*paths: object) -> list[subprocess.CompletedProcess[str]]:
+    """pymcap-cli's `doctor`, an MCAP checker nobody here wrote, on every file at once (9 s for a 30 s log)."""
+    exe = Path(sys.executable).parent / "pymcap-cli"
+    return at_once(*([str(exe) if exe.exists() else "pymcap-cli", "doctor", str(path)] for path in paths))
 
 
 def without_wall_time(doc: dict[str, object]) -> dict[str, object]:
@@ -260,16 +264,12 @@ def test_export_adds_viewer_channels_to_a_plain_log(tmp_path: Path) -> None:
 
 def test_compare_prints_the_robustness_table(tmp_path: Path) -> None:
     paths = [str(tmp_path / f"{law}.mcap") for law in ("vss", "fl")]
-    with contextlib.ExitStack() as stack:  # both at once: each is a whole 200 s run
-        sims = []
-        for law, path in zip(("vss", "fl"), paths, strict=True):
-            argv = [*CLI, "simulate", str(bundled("robustness")), "--controller", law, "--out", path]
-            sims.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
-            stack.callback(sims[-1].wait)
-            stack.callback(sims[-1].kill)
-        for sim in sims:
-            _, err = sim.communicate(timeout=300)
-            assert sim.returncode == 0, err
+    sims = at_once(  # both at once: each is a whole 200 s run
+        *([*CLI, "simulate", str(bundled("robustness")), "--controller", law, "--out", path]
+          for law, path in zip(("vss", "fl"), paths, strict=True))
+    )  # fmt: skip
+    for sim in sims:
+        assert sim.returncode == 0, sim.stdout
     done = cli("compare", *paths, "--window", "100", "200", "--json")
     rows = {r["axis"]: r for r in json.loads(done.stdout)["rows"]}
     # bench/robustness.py: at the default FL gain VSS fluctuates less on every axis, but its dx mean is farther.
